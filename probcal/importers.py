@@ -84,9 +84,15 @@ def detect_marker_groups(columns, prefix: str = "p") -> list[MarkerColumns]:
     return out
 
 
+#: units a command-line quantity may carry beyond the dataset units of FORMAT.md
+QUANTITY_LENGTHS = {**LENGTH_TO_SI, "cm": 1e-2, "um": 1e-6}
+QUANTITY_ANGLES = {**ANGLE_TO_SI, "mrad": 1e-3, "urad": 1e-6}
+
+
 def parse_quantity(text, kind: str, default_unit: str) -> float:
-    """``"0.2mm"``, ``"0.05deg"`` or a bare number (in ``default_unit``) -> SI float."""
-    table = LENGTH_TO_SI if kind == "length" else ANGLE_TO_SI
+    """``"0.2mm"``, ``"0.5mrad"``, ``"0.05deg"`` or a bare number (in ``default_unit``)
+    -> SI float. ``kind``: 'length' or 'angle'."""
+    table = QUANTITY_LENGTHS if kind == "length" else QUANTITY_ANGLES
     s = str(text).strip()
     m = re.fullmatch(r"([-+0-9.eE]+)\s*([a-z]*)", s)
     unit = (m.group(2) if m else "") or default_unit
@@ -95,7 +101,7 @@ def parse_quantity(text, kind: str, default_unit: str) -> float:
     except ValueError:
         value = float("nan")
     if unit not in table or not np.isfinite(value):
-        raise ProbcalError(None, f"{text!r} is not a {kind} (a number, optionally with a "
+        raise ProbcalError(None, f"{text!r} is not {'an' if kind[0] in 'aeiou' else 'a'} {kind} (a number, optionally with a "
                            f"unit: {', '.join(table)})")
     return value * table[unit]
 

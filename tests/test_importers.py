@@ -164,9 +164,13 @@ def test_parse_quantity():
     assert parse_quantity("0.2", "length", "mm") == pytest.approx(2e-4)
     assert parse_quantity("1e-3", "angle", "deg") == pytest.approx(np.radians(1e-3))
     assert parse_quantity("0.05 deg", "angle", "rad") == pytest.approx(np.radians(0.05))
-    for bad in ("1cm", "abc", "nan"):
-        with pytest.raises(ProbcalError):
+    assert parse_quantity("0.5mrad", "angle", "deg") == pytest.approx(5e-4)
+    assert parse_quantity("250um", "length", "mm") == pytest.approx(2.5e-4)
+    for bad in ("1km", "abc", "nan", "0.2deg"):
+        with pytest.raises(ProbcalError, match="is not a length"):
             parse_quantity(bad, "length", "m")
+    with pytest.raises(ProbcalError, match="is not an angle"):
+        parse_quantity("0.5mm", "angle", "rad")
 
 
 # --- commands ---------------------------------------------------------------------------

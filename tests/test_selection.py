@@ -352,3 +352,16 @@ def test_predictive_variance_needs_the_tracker_poses_in_the_fit():
     r = calibrate(d, ["cpa"])
     with pytest.raises(Exception, match="used cpa only"):
         sel.predictive_variance_factor(d, r)
+
+
+def test_prior_tolerance_takes_units_or_the_arms():
+    from probcal.commands.calibrate_cmd import _tolerance
+    from probcal.errors import ProbcalError
+    from probcal.units import Units
+    mm_deg = Units("mm", "deg")
+    assert _tolerance("0.5,0.2", mm_deg) == pytest.approx((5e-4, np.radians(0.2)))
+    assert _tolerance("0.5mm,3.5mrad", Units("m", "rad")) == pytest.approx((5e-4, 3.5e-3))
+    for bad, why in (("0.5", "LENGTH,ANGLE"), ("0.5deg,0.2", "is not a length"),
+                     ("-1,0.2", "positive")):
+        with pytest.raises(ProbcalError, match=why):
+            _tolerance(bad, mm_deg)

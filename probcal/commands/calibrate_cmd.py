@@ -26,7 +26,8 @@ def register(sub):
                                                   "times sqrt(measurement dimension))")
     p.add_argument("--prior", metavar="LENGTH,ANGLE",
                    help="manufacturing tolerances as a prior on every DH parameter, in the "
-                        "dataset's units (e.g. 0.5,0.2 for 0.5 mm and 0.2 deg); with --model "
+                        "dataset's units (e.g. 0.5,0.2 for 0.5 mm and 0.2 deg, or 0.5mm,0.2deg); "
+                        "with --model "
                         "prior or auto it is the prior rung's tolerance, relative to the "
                         "noise scaled by the variance factor (docs/tiago.md)")
     p.add_argument("--model", choices=["auto", "frames", "offsets", "flange", "full", "prior"],
@@ -50,7 +51,7 @@ def register(sub):
                         "--uncertainty cv)")
     p.add_argument("--joint-sigma", metavar="SIGMA|auto",
                    help="revolute joint-reading noise, replacing sensors.yaml's (a number in "
-                        "the dataset's angle unit or with a unit: 0.1deg, 0.002rad); auto "
+                        "the dataset's angle unit or with a unit: 0.1deg, 0.5mrad); auto "
                         "chooses it among 0.25, 0.5, 1, 2, 5 mrad and the stated one like "
                         "--model auto (with the full model)")
     p.add_argument("--no-wrench-span", action="store_true",
@@ -66,13 +67,21 @@ def register(sub):
 
 
 def _tolerance(text, units):
+    """``--prior LENGTH,ANGLE`` (bare numbers in the arm's units, or with units:
+    ``1mm,0.5deg``) -> SI (length, angle)."""
+    from probcal.importers import parse_quantity
+
+    parts = str(text).split(",")
+    if len(parts) != 2:
+        raise ProbcalError(None, f"--prior must be LENGTH,ANGLE, got {text!r}")
     try:
-        length, angle = (float(v) for v in text.split(","))
-    except ValueError:
-        raise ProbcalError(None, f"--prior must be LENGTH,ANGLE, got {text!r}") from None
+        length = parse_quantity(parts[0], "length", units.length)
+        angle = parse_quantity(parts[1], "angle", units.angle)
+    except ProbcalError as e:
+        raise ProbcalError(None, f"--prior: {e.message}") from None
     if not (length > 0 and angle > 0):
         raise ProbcalError(None, f"--prior tolerances must be positive, got {text!r}")
-    return (length * units.length_scale, angle * units.angle_scale)
+    return length, angle
 
 
 def run(args) -> int:
