@@ -22,6 +22,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from probcal.analysis.ranges import joint_ranges
 from probcal.dataset import Dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
@@ -101,6 +102,7 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         result = _reidentify(meas, init, result, hold, kwargs)
     if reweight and len(meas.methods) > 1:
         result = _reweighted(meas, init, result, hold, kwargs)
+    result.fit["joint_ranges"] = joint_ranges(dataset, meas.methods)
     result.fit["seconds"]["total"] = time.perf_counter() - t0
     return result
 

@@ -14,6 +14,10 @@ whole covariance by the fit's variance factor ``s0^2 = chi2 / dof``; ``cv`` by
 ``(s0 k)^2`` with ``k`` the cross-validated factor of ``calibrate --predictive-cv``
 (fit.yaml ``predictive_variance.factor``, :func:`probcal.selection.predictive_variance_factor`),
 meant for poses the calibration did not visit.
+
+Poses beyond the calibrated joint ranges (fit.yaml ``joint_ranges``,
+:mod:`probcal.analysis.ranges`) are extrapolation: each row's ``outside_range`` names the
+joints beyond them, and the summary compares the poses inside and outside.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from probcal.analysis import prediction
+from probcal.analysis.ranges import count_outside, outside_ranges, ranges_in_units
 from probcal.analysis.metrics import error_summary, heldout_errors
 from probcal.errors import CalibrationError, DatasetError
 from probcal.results import load_result
@@ -44,6 +49,7 @@ class Evaluation:
     uncertainty: str = "none"            # what the coverage used
     variance_factor: float = float("nan")
     predictive_factor: float = float("nan")   # fit.yaml predictive_variance.factor (cv)
+    ranges: dict | None = None           # fit.yaml joint_ranges (SI), or None
     notes: list = field(default_factory=list)
 
     def errors_in_units(self, units: Units) -> pd.DataFrame:
@@ -86,8 +92,50 @@ class Evaluation:
                 f"{100 * t[k]:.1f} %" for k in (1, 2, 3)) + ")")
             lines.append("  per axis within 1 sigma: " + ", ".join(
                 f"{a} {100 * c['per_axis'][a][1]:.0f} %" for a in "xyz"))
+        lines.extend(self._range_lines(units))
         lines.extend(f"note: {n}" for n in self.notes)
         return "\n".join(lines)
+
+    def range_summary(self) -> dict | None:
+        """Poses inside and outside the calibrated joint ranges: ``poses_outside``,
+        ``poses``, ``joints`` (joint -> poses outside on it) and per group (``inside``,
+        ``outside``) its ``n_position``, ``position_rmse`` (m) and, with an uncertainty,
+        the share within 1, 2, 3 sigma (3-D)."""
+        if self.ranges is None:
+            return None
+        e = self.errors
+        per_pose = e.groupby("pose", sort=False)["outside_range"].first()
+        out = {"poses": int(len(per_pose)), "poses_outside": int((per_pose != "").sum()),
+               "joints": count_outside(per_pose)}
+        for label, rows in (("inside", e["outside_range"] == ""),
+                            ("outside", e["outside_range"] != "")):
+            g = e[rows]
+            entry = {"n_position": int(len(g)), "position_rmse":
+                     float(np.sqrt(np.mean(g["position_error"] ** 2))) if len(g) else np.nan}
+            if "mahalanobis2" in g and len(g):
+                d2 = g["mahalanobis2"].to_numpy(float)
+                entry["within"] = {k: float(np.mean(d2 <= prediction.CHI2_3[k]))
+                                   for k in prediction.SIGMA_LEVELS}
+            out[label] = entry
+        return out
+
+    def _range_lines(self, units: Units) -> list[str]:
+        r = self.range_summary()
+        if r is None:
+            return []
+        joints = ", ".join(f"{n} {c}" for n, c in r["joints"].items())
+        lines = [f"calibrated joint ranges (fit.yaml): {r['poses_outside']} of {r['poses']} "
+                 f"poses outside them" + (f" ({joints})" if joints else "")]
+        if r["poses_outside"]:
+            for label in ("inside", "outside"):
+                g = r[label]
+                row = (f"  {label:<8} {g['n_position']:>5} positions, RMSE "
+                       f"{g['position_rmse'] / units.length_scale:.4g} {units.length}")
+                if "within" in g:
+                    row += ", within 1 / 2 / 3 sigma " + " / ".join(
+                        f"{100 * g['within'][k]:.0f} %" for k in (1, 2, 3))
+                lines.append(row)
+        return lines
 
 
 def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
@@ -120,6 +168,13 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
         for marker, g in errors.groupby("marker", sort=True):
             summary[str(marker)] = error_summary(g)
     out = Evaluation(result=result_path, dataset=ds_path, errors=errors, summary=summary)
+    ranges = (res.get("fit") or {}).get("joint_ranges")
+    if ranges:
+        out.ranges = ranges_in_units(_checked_ranges(ranges, arm, result_path / "fit.yaml"),
+                                     arm, arm.units, to_si=True)
+        names = list(arm.joint_names)
+        out.errors["outside_range"] = outside_ranges(out.ranges, names,
+                                                     dataset.poses[names].to_numpy(float))
     if uncertainty == "none":
         return out
     try:
@@ -152,4 +207,25 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
     out.errors["mahalanobis2"] = table["mahalanobis2"].to_numpy()
     out.coverage = prediction.coverage(table)
     out.uncertainty, out.variance_factor = uncertainty, s0
+    return out
+
+
+def _checked_ranges(ranges, arm, file) -> dict:
+    """fit.yaml's ``joint_ranges``, or a one-line error naming what is wrong."""
+    if not isinstance(ranges, dict):
+        raise CalibrationError(file, "joint_ranges must map each joint to [min, max]")
+    out = {}
+    for name, pair in ranges.items():
+        if name not in arm.joint_names:
+            raise CalibrationError(file, f"joint_ranges names {name!r}, not a joint of the "
+                                         f"result's arm ({', '.join(arm.joint_names)})")
+        try:
+            lo, hi = (float(v) for v in pair)
+        except (TypeError, ValueError):
+            raise CalibrationError(file, f"joint_ranges.{name} must be [min, max], got "
+                                         f"{pair!r}") from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise CalibrationError(file, f"joint_ranges.{name} must be two finite numbers "
+                                         f"with min <= max, got {pair!r}")
+        out[name] = (lo, hi)
     return out

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from probcal.analysis.ranges import ranges_in_units
 from probcal.dataset import (Frames, atomic_folder, read_yaml, write_csv_atomic,
                              write_yaml_atomic)
 from probcal.errors import DatasetError
@@ -59,6 +60,8 @@ def fit_summary(result: Result, units: Units) -> dict:
     fit = dict(result.fit)
     for key in ("position_rms_before", "position_rms_after"):
         fit[key] = {m: v / units.length_scale for m, v in fit.get(key, {}).items()}
+    if fit.get("joint_ranges"):
+        fit["joint_ranges"] = ranges_in_units(fit["joint_ranges"], result.arm, units)
     fit["methods"] = list(result.methods)
     fit["units"] = units.to_dict()
     if result.torque_offset is not None:

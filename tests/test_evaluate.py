@@ -75,3 +75,95 @@ def test_bad_input_is_one_line_error(folders, capsys, tmp_path):
     assert main(["evaluate", str(tmp_path / "nothing"), str(test)]) == 2
     err = capsys.readouterr().err.strip()
     assert "result folder does not exist" in err and "Traceback" not in err
+
+
+# --- calibrated joint ranges --------------------------------------------------------------
+def test_fit_yaml_records_the_calibrated_joint_ranges_in_file_units(folders):
+    import yaml
+    root, train, test, result = folders
+    fit = yaml.safe_load((result / "fit.yaml").read_text())
+    raw = pd.read_csv(train / "poses.csv")              # the file's units, as arm.yaml
+    names = load(train).arm.joint_names
+    assert list(fit["joint_ranges"]) == list(names)
+    for n in names:
+        assert fit["joint_ranges"][n] == pytest.approx([raw[n].min(), raw[n].max()], rel=1e-9)
+
+
+def test_ranges_units_margin_and_counts():
+    from types import SimpleNamespace
+    from probcal.analysis import ranges as rg
+    from probcal.units import Units
+    arm = SimpleNamespace(joints=[SimpleNamespace(name="lift", is_prismatic=True),
+                                  SimpleNamespace(name="j1", is_prismatic=False)])
+    si = {"lift": (0.0, 0.3), "j1": (-1.0, 1.0)}
+    mm_deg = rg.ranges_in_units(si, arm, Units("mm", "deg"))
+    assert mm_deg["lift"] == pytest.approx([0, 300]) and mm_deg["j1"] == pytest.approx(
+        [-np.degrees(1), np.degrees(1)])
+    back = rg.ranges_in_units(mm_deg, arm, Units("mm", "deg"), to_si=True)
+    assert back["lift"] == pytest.approx([0, 0.3]) and back["j1"] == pytest.approx([-1, 1])
+    # margins: 5 % of the width (15 mm, 0.1 rad); a joint that did not move: 1e-3
+    q = np.array([[0.31, 0.0], [0.32, 0.0], [0.1, 1.09], [0.1, -1.11], [0.4, 2.0]])
+    out = rg.outside_ranges(si, ["lift", "j1"], q)
+    assert out == ["", "lift", "", "j1", "lift;j1"]
+    assert rg.count_outside(pd.Series(out)) == {"lift": 2, "j1": 2}
+    assert rg.outside_ranges({"j1": (0.5, 0.5)}, ["lift", "j1"], [[9, 0.5009], [9, 0.502]]) \
+        == ["", "j1"]
+
+
+def test_evaluate_flags_the_poses_beyond_the_calibrated_ranges(tmp_path, capsys):
+    """Calibrate on the poses with joint j2 in the lower part of its sampled range; every
+    held-out pose beyond it (by the margin) is named, independently of the library."""
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 7, poses=160)
+    j = ds.arm.joint_names[1]
+    q = ds.poses[j].to_numpy()
+    cut = np.quantile(q, 0.7)
+    full = ds.poses
+    ds.poses = full[q <= cut].reset_index(drop=True)
+    write(ds, tmp_path / "train")
+    ds.poses = full[(q > cut) | (full["pose"] % 5 == 0)].reset_index(drop=True)
+    write(ds, tmp_path / "test")
+    write_result(calibrate(load(tmp_path / "train")), tmp_path / "r")
+    ev = evaluate(tmp_path / "r", load(tmp_path / "test"))
+    tq = load(tmp_path / "train").poses[ds.arm.joint_names].to_numpy()
+    hq = load(tmp_path / "test").poses[ds.arm.joint_names].to_numpy()
+    lo, hi = tq.min(0), tq.max(0)
+    m = np.maximum(0.05 * (hi - lo), 1e-3)
+    beyond = (hq < lo - m) | (hq > hi + m)
+    expected = [";".join(np.array(ds.arm.joint_names)[b]) for b in beyond]
+    assert list(ev.errors["outside_range"]) == expected
+    assert beyond[:, 1].sum() > 10                       # the test does test something
+    r = ev.range_summary()
+    assert r["poses_outside"] == int(beyond.any(1).sum()) and r["joints"][j] == beyond[:, 1].sum()
+    assert r["inside"]["n_position"] + r["outside"]["n_position"] == len(hq)
+    assert main(["evaluate", str(tmp_path / "r"), str(tmp_path / "test"),
+                 "--out", str(tmp_path / "e.csv")]) == 0
+    text = capsys.readouterr().out
+    assert f"{r['poses_outside']} of {len(hq)} poses outside them ({j} " in text
+    assert list(pd.read_csv(tmp_path / "e.csv", keep_default_na=False)["outside_range"]) \
+        == expected
+
+
+def test_bad_joint_ranges_in_fit_yaml_is_one_line_error(folders, capsys, tmp_path):
+    import shutil
+    import yaml
+    root, train, test, result = folders
+    for bad, why in (({"nope": [0, 1]}, "not a joint"), ({"j1": [1, 0]}, "min <= max"),
+                     ({"j1": "wide"}, "must be [min, max]")):
+        r = tmp_path / f"r{len(why)}"
+        shutil.copytree(result, r)
+        fit = yaml.safe_load((r / "fit.yaml").read_text())
+        names = load(train).arm.joint_names
+        fit["joint_ranges"] = {(names[0] if k == "j1" else k): v for k, v in bad.items()}
+        (r / "fit.yaml").write_text(yaml.safe_dump(fit))
+        assert main(["evaluate", str(r), str(test)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "fit.yaml" in err and why in err, err
+    # a result written before joint_ranges existed: no range line, no column
+    r = tmp_path / "old"
+    shutil.copytree(result, r)
+    fit = yaml.safe_load((r / "fit.yaml").read_text())
+    del fit["joint_ranges"]
+    (r / "fit.yaml").write_text(yaml.safe_dump(fit))
+    ev = evaluate(r, load(test))
+    assert "outside_range" not in ev.errors and ev.range_summary() is None
+    assert "calibrated joint ranges" not in ev.text(load(test).arm.units)

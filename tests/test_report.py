@@ -236,3 +236,8 @@ def test_predictive_variance_is_reported_when_fit_yaml_has_it(puma_mm, tmp_path)
     html = (tmp_path / "r.html").read_text(encoding="utf-8")
     assert "Predicting new poses" in html and f"k = {k:.3g}" in html
     assert "5-fold cross-validation over the poses (40 held-out positions)" in html
+    # the calibrated joint ranges, in the file's units (the puma's poses.csv, as written)
+    raw = pd.read_csv(D / "poses.csv")
+    j = read_yaml(D / "arm.yaml")["joints"][2]["name"]
+    assert "Calibrated joint ranges" in html
+    assert f"<td>{raw[j].min():.4g}</td><td>{raw[j].max():.4g}</td>" in html

@@ -7,12 +7,15 @@ def register(sub):
                        description="Predict the tracker poses of DATASET (poses.csv, for "
                                    "example a session not used for calibration) with the "
                                    "calibrated RESULT folder, and print the position "
-                                   "(and orientation) errors per marker and overall, and "
-                                   "how many errors fall within 1, 2, 3 predicted sigma.")
+                                   "(and orientation) errors per marker and overall, "
+                                   "how many errors fall within 1, 2, 3 predicted sigma, "
+                                   "and which poses lie beyond the joint ranges the result "
+                                   "was calibrated over (fit.yaml joint_ranges).")
     p.add_argument("result", help="result folder written by 'probcal calibrate'")
     p.add_argument("dataset", help="dataset folder with poses.csv (the same joints)")
-    p.add_argument("--out", help="CSV of every row's error, in the dataset's units "
-                                 "(written atomically)")
+    p.add_argument("--out", help="CSV of every row's error, in the dataset's units, with "
+                                 "outside_range naming the joints beyond the calibrated "
+                                 "ranges (written atomically)")
     p.add_argument("--uncertainty", choices=("scaled", "cv", "stated", "none"),
                    default="scaled",
                    help="predicted covariance: the result's parameter covariance plus the "

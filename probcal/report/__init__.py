@@ -68,6 +68,7 @@ class ReportData:
     dataset_path: Path | None = None
     truth: dict | None = None            # nees, dof, p_value, n, within_2sigma
     notes: list = field(default_factory=list)
+    prismatic_joints: tuple = ()         # names (their ranges are lengths)
 
     @property
     def has_before(self) -> bool:
@@ -232,7 +233,8 @@ def collect(result_dir, dataset_dir=None, progress: Progress = None) -> ReportDa
     cov = res.get("covariance")
     data = ReportData(result_path=Path(result_dir), arm_name=arm.name, units=units,
                       methods=methods, fit=fit, parameters=params, covariance=cov,
-                      correlation=None if cov is None or cov.empty else _correlation(cov))
+                      correlation=None if cov is None or cov.empty else _correlation(cov),
+                      prismatic_joints=tuple(j.name for j in arm.joints if j.is_prismatic))
     if "residuals" in res:
         r = res["residuals"].rename(columns={"whitened": "after"})
         data.residuals = r

@@ -219,9 +219,26 @@ def _fit_section(data, figures) -> str:
                    f"95 / 99.7 %); the factor k = {_num(pv['factor'], '.3g')} on top of s0 "
                    "makes them honest on average. <code>probcal evaluate --uncertainty cv"
                    "</code> predicts new poses with (s0 k)².</p>")
+    out.append(_ranges_table(data))
     out.append(_figure(figure_by_name(figures, "chi_square")))
     out.append("</section>")
     return "".join(out)
+
+
+def _ranges_table(data) -> str:
+    """fit.yaml's calibrated joint ranges (probcal.analysis.ranges), in the file's units."""
+    ranges = data.fit.get("joint_ranges") or {}
+    if not isinstance(ranges, dict) or not ranges:
+        return ""
+    rows = []
+    for name, pair in ranges.items():
+        unit = data.units.length if name in data.prismatic_joints else data.units.angle
+        lo, hi = (pair if isinstance(pair, (list, tuple)) and len(pair) == 2 else (None, None))
+        rows.append([_e(name), _num(lo, ".4g"), _num(hi, ".4g"), _e(unit)])
+    return ("<h3>Calibrated joint ranges</h3><p>The readings of each joint over the "
+            "measurements fitted. Outside them the model extrapolates; <code>probcal "
+            "evaluate</code> names the poses beyond them.</p>"
+            + _table(["joint", "min", "max", "unit"], rows, ["name", "", "", ""]))
 
 
 def _parameters_section(data, figures) -> str:
