@@ -517,6 +517,37 @@ def test_cli_options(tmp_path):
     check_white(ref_tracker_z(RefDataset(out), "poses"), "ur5 mm/deg poses")
 
 
+def test_cli_holdout_poses_of_the_same_truth(tmp_path, capsys):
+    """--holdout: OUT is byte for byte the dataset without it; the held-out poses are new
+    configurations whose measurements the reference reproduces from the same truth."""
+    base = ["simulate", "--arm", "puma560", "--methods", "open-loop,cpa", "--poses", "30",
+            "--markers", "2", "--seed", "5"]
+    assert main(base + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(base + ["--out", str(tmp_path / "D"), "--holdout", "25"]) == 0
+    assert "wrote " + str(tmp_path / "D-holdout") + ": 25 held-out poses" in capsys.readouterr().out
+    for f in ("arm.yaml", "frames.yaml", "sensors.yaml", "poses.csv", "circles.csv",
+              "truth/arm.yaml", "truth/frames.yaml"):
+        assert (tmp_path / "D" / f).read_bytes() == (tmp_path / "plain" / f).read_bytes(), f
+    held = tmp_path / "D-holdout"
+    assert not (held / "circles.csv").exists()
+    assert (held / "truth/arm.yaml").read_bytes() == (tmp_path / "D/truth/arm.yaml").read_bytes()
+    hp, dp = pd.read_csv(held / "poses.csv"), pd.read_csv(tmp_path / "D" / "poses.csv")
+    assert sorted(hp["pose"].unique()) == list(range(30, 55)) and len(hp) == 50
+    joints = [c for c in dp.columns if c.startswith("j")]
+    d = np.abs(hp[joints].to_numpy()[:, None] - dp[joints].to_numpy()[None]).max(axis=2)
+    assert d.min() > 1e-3                                   # not repeats of the first poses
+    check_white(ref_tracker_z(RefDataset(held), "poses"), "held-out poses")
+    # named folder; errors are one line
+    assert main(base + ["--out", str(tmp_path / "E"), "--holdout", "5", "--holdout-out",
+                        str(tmp_path / "H")]) == 0 and (tmp_path / "H" / "poses.csv").is_file()
+    for bad, why in ((["--methods", "cpa", "--holdout", "5"], "add open-loop"),
+                     (["--holdout-out", str(tmp_path / "H2")], "needs --holdout"),
+                     (["--holdout", "5", "--holdout-out", str(tmp_path / "F")], "is the --out")):
+        assert main(["simulate", "--arm", "puma560", "--out", str(tmp_path / "F")] + bad) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and why in err, err
+
+
 # ---------------------------------------------------------------------------------------
 # Building blocks
 

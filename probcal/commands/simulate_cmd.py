@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from probcal.commands.args import positive_int, units as units_arg
+from probcal.errors import ProbcalError
 from probcal.simulate.profiles import PROFILES
 
 _EPILOG = """\
@@ -62,7 +64,13 @@ def register(subparsers) -> None:
     g.add_argument("--preload", type=float, default=0.0, metavar="N",
                    help="JMM, fewer than 6 joints: fixture preload in null(J_F^T), N "
                         "(default: 0)")
+    g.add_argument("--holdout", type=positive_int, default=None, metavar="N",
+                   help="also write N held-out open-loop poses of the same truth, frames "
+                        "and devices (new random configurations) as a second dataset, "
+                        "for 'probcal evaluate'; OUT itself is as without it")
     o = p.add_argument_group("output")
+    o.add_argument("--holdout-out", metavar="DIR", default=None,
+                   help="folder of the held-out dataset (default: OUT-holdout)")
     o.add_argument("--units", type=units_arg, default=None, metavar="LENGTH,ANGLE",
                    help="units of the written files, e.g. mm,deg (default: the arm's)")
     o.add_argument("--no-nominal-frames", action="store_true",
@@ -73,16 +81,27 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from probcal.arms import resolve_arm
     from probcal.dataset import write
-    from probcal.simulate import simulate
+    from probcal.simulate import simulate, simulate_holdout
 
     arm = resolve_arm(args.arm)
     # options not given are left out, so the profile's defaults (PROFILE_DEFAULTS) apply
     given = {k: v for k, v in (("poses", args.poses), ("cpa_points", args.cpa_points),
                                ("jmm_repeats", args.jmm_repeats),
                                ("jmm_torque", args.jmm_torque)) if v is not None}
-    ds = simulate(arm, args.methods, args.profile, args.seed, markers=args.markers,
-                  orientation=args.orientation, preload=args.preload, units=args.units,
+    kwargs = dict(markers=args.markers, orientation=args.orientation, preload=args.preload,
+                  units=args.units,
                   nominal_frames="none" if args.no_nominal_frames else "rough", **given)
+    if args.holdout_out is not None and args.holdout is None:
+        raise ProbcalError(None, "--holdout-out needs --holdout N")
+    held = None
+    if args.holdout is None:
+        ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)
+    else:
+        ds, held = simulate_holdout(arm, args.methods, args.profile, args.seed,
+                                    args.holdout, **kwargs)
+        held_out = Path(args.holdout_out or f"{str(args.out).rstrip('/')}-holdout")
+        if held_out.resolve() == Path(args.out).resolve():
+            raise ProbcalError(None, f"--holdout-out {held_out} is the --out folder")
     write(ds, args.out)
     parts = []
     if ds.poses is not None:
@@ -94,4 +113,8 @@ def run(args) -> int:
         parts.append(f"wrenches.csv {len(ds.wrenches)} trials")
     print(f"wrote {args.out}: {ds.arm.name} ({ds.arm.n} joints), profile {args.profile}, "
           f"seed {args.seed}: {'; '.join(parts)}; truth in {args.out}/truth")
+    if held is not None:
+        write(held, held_out)
+        print(f"wrote {held_out}: {held.poses['pose'].nunique()} held-out poses "
+              f"({len(held.poses)} rows) of the same truth")
     return 0

@@ -4,7 +4,8 @@
 arm under a profile of devices (:mod:`probcal.simulate.profiles`) and returns a
 :class:`probcal.dataset.Dataset` with ``truth_arm`` and ``truth_frames``.
 """
-from probcal.simulate.experiment import METHODS, Options, parse_methods, simulate
+from probcal.simulate.experiment import (METHODS, Options, parse_methods, simulate,
+                                         simulate_holdout)
 from probcal.simulate.profiles import PROFILES
 
-__all__ = ["METHODS", "Options", "PROFILES", "parse_methods", "simulate"]
+__all__ = ["METHODS", "Options", "PROFILES", "parse_methods", "simulate", "simulate_holdout"]

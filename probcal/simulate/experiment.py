@@ -18,6 +18,10 @@ placed by the NOMINAL arm at the read clamped configuration) or nothing
 (identity rotation, written without ``rpy``). FORMAT.md's ``c`` of ``wrenches.csv`` is not
 written anywhere: it is the gravity model's torques plus the torque sensors' offsets, and
 a reader estimates it (e.g. as the mean of ``tau - J_F^T w`` over the rows).
+
+:func:`simulate_holdout` adds held-out open-loop poses of the same truth, frames and
+devices (new random configurations, from a stream of their own, so the calibration
+dataset is the one :func:`simulate` writes without them).
 """
 from __future__ import annotations
 
@@ -39,7 +43,8 @@ from probcal.units import Units
 
 METHODS = ("open-loop", "cpa", "jmm")
 DEG = np.pi / 180.0
-_STREAMS = ("truth", "frames", "devices", "open-loop", "cpa", "jmm", "guess")
+# appended streams leave the earlier ones as they were (SeedSequence children by index)
+_STREAMS = ("truth", "frames", "devices", "open-loop", "cpa", "jmm", "guess", "holdout")
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,24 @@ def simulate(arm: Arm, methods=METHODS, profile: str = "ideal", seed: int = 0,
     (SI tables, ``truth_arm`` and ``truth_frames`` set); write it with
     :func:`probcal.dataset.write`. Raises ProbcalError for bad arguments.
     """
+    return _simulate(arm, methods, profile, seed, 0, options)[0]
+
+
+def simulate_holdout(arm: Arm, methods=METHODS, profile: str = "ideal", seed: int = 0,
+                     holdout: int = 100, **options) -> tuple[Dataset, Dataset]:
+    """``simulate(arm, methods, profile, seed, **options)`` and a second dataset of
+    ``holdout`` further open-loop poses (pose ids following the first's) of the same true
+    arm, frames and devices, for checking a calibration on poses it was not fitted to
+    (``probcal evaluate``). Needs open-loop among ``methods``."""
+    if holdout < 1:
+        raise ProbcalError(None, f"simulate: holdout must be at least 1, got {holdout}")
+    if "open-loop" not in parse_methods(methods):
+        raise ProbcalError(None, "simulate: held-out poses are open-loop poses: add "
+                                 "open-loop to the methods")
+    return _simulate(arm, methods, profile, seed, holdout, options)
+
+
+def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
     opts = _options({**PROFILE_DEFAULTS.get(profile, {}), **options})
     methods = parse_methods(methods)
     if profile not in PROFILES:
@@ -158,6 +181,12 @@ def simulate(arm: Arm, methods=METHODS, profile: str = "ideal", seed: int = 0,
         tables["poses"] = simulate_open_loop(
             true_arm, limits, tracker_T[name], markers, dev.pose_tracker, dev.joints,
             rng["open-loop"], poses=opts.poses, orientation=opts.orientation, tracker_name=name)
+        if holdout:
+            held = simulate_open_loop(
+                true_arm, limits, tracker_T[name], markers, dev.pose_tracker, dev.joints,
+                rng["holdout"], poses=holdout, orientation=opts.orientation,
+                tracker_name=name)
+            held["pose"] += opts.poses
         used_trackers[name] = tracker_T[name]
         used_markers.update(markers)
     if "cpa" in methods:
@@ -198,6 +227,18 @@ def simulate(arm: Arm, methods=METHODS, profile: str = "ideal", seed: int = 0,
     stated = default_sensors()
     for section, sigmas in dev.stated().items():
         getattr(stated, section).update(sigmas)
-    return Dataset(arm=nominal, frames=frames, sensors=stated, poses=tables.get("poses"),
-                   circles=tables.get("circles"), wrenches=tables.get("wrenches"),
-                   truth_arm=true_arm, truth_frames=truth_frames)
+    ds = Dataset(arm=nominal, frames=frames, sensors=stated, poses=tables.get("poses"),
+                 circles=tables.get("circles"), wrenches=tables.get("wrenches"),
+                 truth_arm=true_arm, truth_frames=truth_frames)
+    if not holdout:
+        return ds, None
+    name = dev.pose_tracker.name                  # the held-out poses' tracker and markers
+    held_frames = Frames(trackers={name: frames.trackers[name]} if name in frames.trackers
+                         else {}, markers={k: frames.markers[k] for k in markers
+                                           if k in frames.markers},
+                         point_markers={k for k in points if k in markers})
+    held_truth = Frames(trackers={name: used_trackers[name]},
+                        markers={k: used_markers[k] for k in markers},
+                        point_markers={k for k in points if k in markers})
+    return ds, Dataset(arm=nominal, frames=held_frames, sensors=stated, poses=held,
+                       truth_arm=true_arm, truth_frames=held_truth)
