@@ -42,8 +42,9 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     if fit.get("noise_scale"):
         scaled = ", ".join(f"{m} x{k:.3g}" for m, k in fit["noise_scale"].items())
         lines.append(f"  stated noise scaled where the residuals were inconsistent with it: {scaled}")
-    verdict = ("consistent with the stated noise" if 0.001 < fit["p_value"] < 0.999
-               else "INCONSISTENT with the stated noise (check sensors.yaml or outliers)")
+    noise = "the scaled noise" if fit.get("noise_scale") else "the stated noise"
+    verdict = (f"consistent with {noise}" if 0.001 < fit["p_value"] < 0.999
+               else f"INCONSISTENT with {noise} (check sensors.yaml or outliers)")
     lines.append(f"  chi-square {fit['chi2']:.1f} on {fit['dof']} dof (p = {fit['p_value']:.3g}): "
                  f"{verdict}")
     secs = fit["seconds"]

@@ -93,15 +93,32 @@ def _num(v, fmt: str = ".6g") -> str:
     return format(f, fmt)
 
 
-def _verdict(p) -> tuple[str, str]:
+def _verdict(p, noise: str = "the stated noise") -> tuple[str, str]:
     if p is None or not np.isfinite(p):
         return "not testable", ""
     if 0.001 < p < 0.999:
-        return "consistent with the stated noise", "good"
+        return f"consistent with {noise}", "good"
     if p <= 0.001:
-        return "residuals too large for the stated noise (model error, outliers, or noise " \
+        return f"residuals too large for {noise} (model error, outliers, or noise " \
                "underestimated)", "bad"
-    return "residuals too small for the stated noise (noise overestimated)", "bad"
+    return f"residuals too small for {noise} (noise overestimated)", "bad"
+
+
+def _noise(fit) -> str:
+    """What the fit's chi-square tests: the stated noise, or it scaled (fit.yaml noise_scale)."""
+    return "the scaled noise" if fit.get("noise_scale") else "the stated noise"
+
+
+def _noise_scale_text(fit) -> str:
+    scale = fit.get("noise_scale")
+    if not isinstance(scale, dict) or not scale:
+        return ""
+    parts = ", ".join(f"{_e(m)} ×{_num(k, '.3g')}" for m, k in scale.items())
+    return ("<p>Fusing several methods, probcal scaled the stated noise of each method whose "
+            f"residuals were inconsistent with it ({parts}; fit.yaml <code>noise_scale</code>; "
+            "<code>calibrate --no-reweight</code> keeps the stated noise), so the test below "
+            "is against the scaled noise. A large factor says that method's sensors.yaml "
+            "understates its errors.</p>")
 
 
 def _figure(fig) -> str:
@@ -139,7 +156,7 @@ def _cards(data) -> str:
     fit = data.fit
     cards = []
     if "chi2" in fit and "dof" in fit:
-        text, cls = _verdict(fit.get("p_value"))
+        text, cls = _verdict(fit.get("p_value"), _noise(fit))
         cards.append(("χ² test", f"{_num(fit['chi2'], '.1f')} / {fit['dof']} dof",
                       f'p = {_num(fit.get("p_value"), ".3g")}: <span class="{cls}">{_e(text)}</span>'))
     b = (fit.get("position_rms_before") or {}).get("open-loop")
@@ -179,7 +196,8 @@ def _fit_section(data, figures) -> str:
     if "chi2" not in fit:
         out.append("<p>The result folder has no fit.yaml: no test available.</p></section>")
         return "".join(out)
-    text, cls = _verdict(fit.get("p_value"))
+    text, cls = _verdict(fit.get("p_value"), _noise(fit))
+    out.append(_noise_scale_text(fit))
     out.append(f"<p>χ² = {_num(fit['chi2'], '.2f')} on {fit.get('dof')} degrees of freedom, "
                f"p = {_num(fit.get('p_value'), '.3g')}: <b class=\"{cls}\">{_e(text)}</b>. "
                "The χ² sums every whitened residual squared (measurements, joint-reading "
