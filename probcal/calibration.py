@@ -27,7 +27,7 @@ from probcal.dataset import Dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
 from probcal.problem import initial_values, measurements
-from probcal.reweight import noise_scales, scale_noise
+from probcal.reweight import scale_noise, scales_settled, updated_scales
 from probcal.solve import Result, identify, solve
 
 #: share of a held parameter's column-scaled effect left at the estimate to free it there
@@ -108,19 +108,22 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
 
 
 def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
-                rounds: int = 6) -> Result:
-    """Fused solve again with each inconsistent method's noise scaled (probcal.reweight)."""
+                rounds: int = 8) -> Result:
+    """Fused solve again with each inconsistent method's noise scaled (probcal.reweight),
+    the factors re-estimated each round until they settle."""
     total: dict = {}
-    for _ in range(rounds):
-        scales = noise_scales(result.fit["chi2_measurements_after"],
-                              result.fit.get("dof_per_method", result.fit["rows_per_method"]))
-        if not scales:
+    done = 0
+    for done in range(rounds + 1):
+        fit = result.fit
+        new = updated_scales(total, fit["chi2_measurements_after"],
+                             fit.get("dof_per_method", fit["rows_per_method"]))
+        if scales_settled(total, new) or done == rounds:
             break
-        for m, k in scales.items():
-            total[m] = total.get(m, 1.0) * k
+        total = new
         result = solve(scale_noise(meas, total), init, hold=hold, **kwargs)
     if total:
         result.fit["noise_scale"] = {m: float(k) for m, k in sorted(total.items())}
+        result.fit["reweight_rounds"] = int(done)
     return result
 
 

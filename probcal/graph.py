@@ -50,6 +50,8 @@ class Measurements:
     axis_sigma_direction: float = 1e-6                    # rad: ties a circle to its joint axis
     axis_sigma_position: float = 1e-7                     # m
     latent_wrenches: bool = True                          # JMM: true wrenches as variables
+    open_loop_joint_scale: float = 1.0                    # open loop's joint sigmas times
+                                                          # this (probcal.reweight)
     group_markers: bool = True                            # point markers read at the same
                                                           # poses share their joint errors
     wrench_span: bool = True                              # JMM, n < 6: wrenches span range(J_F)
@@ -184,11 +186,12 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
 
     groups, singles = _point_groups(meas) if meas.group_markers and np.any(jsig > 0) else \
         ([], list(meas.pose_batches))
+    jsig_pose = jsig * meas.open_loop_joint_scale
     for tracker, marker, batch, ids in singles:
         tk = tracker_key(tracker)
         mk = marker_key(marker, batch)
         batch = replace(batch, robust=robust, robust_k=kval(6 if batch.has_orientation else 3),
-                        joint_sigma=jsig)
+                        joint_sigma=jsig_pose)
         factors.append(FactorInfo("open-loop", f"{tracker}/{marker}", "pose", graph.size(),
                                   6 if batch.has_orientation else 3, list(ids)))
         graph.add(make_pose_factor(layout, batch, dh_keys, tk, mk))
@@ -197,7 +200,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
         mks = [marker_key(marker, batch) for marker, batch in members]
         first = members[0][1]
         group = PointGroupBatch(q=first.q, xyz=np.stack([b.xyz for _, b in members], axis=1),
-                                position_sigma=first.position_sigma, joint_sigma=jsig,
+                                position_sigma=first.position_sigma, joint_sigma=jsig_pose,
                                 robust=robust, robust_k=kval(3 * len(members)))
         label = f"{tracker}/" + "+".join(m for m, _ in members)
         factors.append(FactorInfo("open-loop", label, "pose-group", graph.size(),

@@ -8,6 +8,13 @@ chi-square is inconsistent with its stated noise (``p < 0.001``, only ever too l
 sigma of its measurements scaled by ``sqrt(chi2 / rows)`` and the problem is solved again
 (Helmert's variance component estimation, a few rounds). Methods whose noise is stated right
 are left alone, so consistent data are never reweighted.
+
+Each round re-estimates every scaled method's factor from its residuals under the current
+scales (:func:`updated_scales`), so a factor can shrink as well as grow: a method whose
+residuals were inflated only because another, overweighted method pulled the shared
+parameters returns to its stated noise once that method is scaled. Factors never go below
+1 (the stated noise is a floor); the rounds end when no factor changes by more than
+:data:`SCALE_TOL`.
 """
 from __future__ import annotations
 
@@ -19,6 +26,8 @@ from scipy import stats
 from probcal.graph import Measurements
 
 P_INCONSISTENT = 1e-3
+#: relative change of every factor below which the rounds stop
+SCALE_TOL = 0.01
 
 
 def noise_scales(chi2: dict, rows: dict, p: float = P_INCONSISTENT) -> dict:
@@ -31,8 +40,28 @@ def noise_scales(chi2: dict, rows: dict, p: float = P_INCONSISTENT) -> dict:
     return out
 
 
+def updated_scales(total: dict, chi2: dict, rows: dict, p: float = P_INCONSISTENT) -> dict:
+    """The factors for the next round: each scaled method's ``total`` times
+    ``sqrt(chi2 / rows)`` of the solve under ``total`` (at least 1; a method back at 1 is
+    dropped), and :func:`noise_scales` for the methods not scaled yet."""
+    out = {m: k for m, k in noise_scales(chi2, rows, p).items() if m not in total}
+    for m, k in total.items():
+        n = rows.get(m, 0)
+        k = k * float(np.sqrt(chi2[m] / n)) if n and m in chi2 else k
+        if k > 1.0 + SCALE_TOL:
+            out[m] = k
+    return out
+
+
+def scales_settled(old: dict, new: dict) -> bool:
+    """True when no factor changed by more than :data:`SCALE_TOL` (absent = 1)."""
+    return all(abs(new.get(m, 1.0) / old.get(m, 1.0) - 1.0) <= SCALE_TOL
+               for m in set(old) | set(new))
+
+
 def scale_noise(meas: Measurements, scales: dict) -> Measurements:
-    """A copy of ``meas`` with each method's measurement sigmas multiplied by its scale."""
+    """A copy of ``meas`` with each method's measurement sigmas multiplied by its scale
+    (open loop: the tracker's and, in its whitening, the joint readings')."""
     s = {m: float(v) for m, v in scales.items()}
     out = replace(meas)
     if "open-loop" in s:
@@ -40,6 +69,8 @@ def scale_noise(meas: Measurements, scales: dict) -> Measurements:
         out.pose_batches = [(t, m, replace(b, position_sigma=b.position_sigma * k,
                                            orientation_sigma=b.orientation_sigma * k), ids)
                             for t, m, b, ids in meas.pose_batches]
+        # the joint readings' part of the pose whitening too: all of the method's noise
+        out.open_loop_joint_scale = meas.open_loop_joint_scale * k
     if "cpa" in s:
         k = s["cpa"]
         out.sweeps = [(name, t, j, replace(pts, sigma=pts.sigma * k), qh)

@@ -1,0 +1,78 @@
+"""Fused methods: a method whose stated noise is too small is scaled to its residuals
+(probcal.reweight), consistent ones never; the summary and the report say so."""
+import numpy as np
+import pytest
+from scipy import stats
+
+from probcal.arms import builtin_arm
+from probcal.calibration import calibrate
+from probcal.cli import main
+from probcal.dataset import load, write, write_yaml_atomic, read_yaml
+from probcal.reweight import noise_scales
+from probcal.simulate import simulate
+
+
+def test_noise_scales_only_for_chi_square_too_large():
+    n = 400
+    ok = stats.chi2.ppf(0.5, n)
+    assert noise_scales({"cpa": ok, "open-loop": 0.2 * n}, {"cpa": n, "open-loop": n}) == {}
+    out = noise_scales({"cpa": 25.0 * n, "open-loop": ok}, {"cpa": n, "open-loop": n})
+    assert out == {"cpa": pytest.approx(5.0)}
+
+
+@pytest.fixture(scope="module")
+def understated(tmp_path_factory):
+    """Ideal open loop + CPA on the puma, with circles.csv's noise stated 5 times too small."""
+    root = tmp_path_factory.mktemp("reweight")
+    ds = simulate(builtin_arm("puma560"), ["open-loop", "cpa"], "ideal", 2, poses=60,
+                  cpa_points=20)
+    write(ds, root / "D")
+    s = read_yaml(root / "D" / "sensors.yaml")
+    s["circles"]["position_sigma"] /= 5.0
+    write_yaml_atomic(root / "D" / "sensors.yaml", s)
+    return root
+
+
+def test_understated_method_is_scaled_and_the_fit_is_consistent_again(understated):
+    res = calibrate(load(understated / "D"))
+    scale = res.fit["noise_scale"]
+    assert set(scale) == {"cpa"} and 4.0 < scale["cpa"] < 6.0, scale
+    assert 0.001 < res.fit["p_value"] < 0.999
+    plain = calibrate(load(understated / "D"), reweight=False)
+    assert "noise_scale" not in plain.fit and plain.fit["p_value"] < 1e-3
+    # consistent data are never reweighted
+    clean = simulate(builtin_arm("puma560"), ["open-loop", "cpa"], "ideal", 2, poses=60,
+                     cpa_points=20)
+    assert "noise_scale" not in calibrate(clean).fit
+
+
+def test_summary_and_report_name_the_scaled_noise(understated, capsys):
+    R = understated / "R"
+    assert main(["calibrate", str(understated / "D"), "--out", str(R)]) == 0
+    out = capsys.readouterr().out
+    assert "stated noise scaled where the residuals were inconsistent with it: cpa x" in out
+    assert "consistent with the scaled noise" in out
+    assert main(["report", str(R), "--out", str(understated / "r.html"), "--quiet"]) == 0
+    html = (understated / "r.html").read_text(encoding="utf-8")
+    assert "scaled the stated noise of each method" in html and "cpa ×" in html
+    assert "consistent with the scaled noise" in html
+    assert main(["calibrate", str(understated / "D"), "--out", str(understated / "R2"),
+                 "--no-reweight"]) == 0
+    out = capsys.readouterr().out
+    assert "INCONSISTENT with the stated noise" in out and "noise scaled" not in out
+
+
+def test_understated_joint_noise_settles_the_open_loop_factor(tmp_path):
+    """Open loop whose joint readings dominate its whitening, their sigma stated 4x too
+    small: the factor scales the joint part too, so it settles (before, scaling only the
+    tracker's sigma left the chi-square unchanged and the factor grew every round)."""
+    ds = simulate(builtin_arm("puma560"), ["open-loop", "jmm"], "ideal", 3, poses=80,
+                  jmm_repeats=4, sigmas={"poses": {"position_sigma": 2e-6},
+                                         "joints": {"sigma": 1e-3}})
+    write(ds, tmp_path / "D")
+    s = read_yaml(tmp_path / "D" / "sensors.yaml")
+    s["joints"]["sigma"] /= 4.0
+    write_yaml_atomic(tmp_path / "D" / "sensors.yaml", s)
+    res = calibrate(load(tmp_path / "D"))
+    assert 3.0 < res.fit["noise_scale"]["open-loop"] < 5.0, res.fit["noise_scale"]
+    assert res.fit["reweight_rounds"] < 8 and 0.001 < res.fit["p_value"] < 0.999
