@@ -39,7 +39,8 @@ class URDFJoint:
     ``origin`` is the 4x4 pose of the child link frame in the parent link frame at q = 0;
     ``axis`` the unit motion axis in the child frame (zeros for a fixed joint);
     ``limits`` ``(lower, upper)`` in rad or m, None for fixed and continuous joints or
-    when the URDF gives none; ``mimic`` the name of the joint it mimics, if any.
+    when the URDF gives none or lower == upper (an absent bound is 0, as in the URDF spec;
+    lower > upper is an error); ``mimic`` the name of the joint it mimics, if any.
     """
 
     name: str
@@ -69,13 +70,17 @@ class URDFModel:
     def root(self) -> str:
         """The link that is no joint's child (the first one in file order)."""
         children = {j.child for j in self.joints}
-        return next(link for link in self.links if link not in children)
+        root = next((link for link in self.links if link not in children), None)
+        if root is None:
+            raise ProbcalError(self.file, _loop_message(self.joints))
+        return root
 
     def chain(self, base: str, tip: str) -> tuple[URDFJoint, ...]:
         """The joints from link ``base`` down to link ``tip``, base to tip (fixed included).
 
         Raises ProbcalError (naming the file) for an unknown link, base == tip, a tip
-        that does not descend from base, or a planar/floating joint on the way.
+        that does not descend from base, a loop of joints, or a planar/floating joint on
+        the way.
         """
         for role, link in (("base", base), ("tip", tip)):
             if link not in self.links:
@@ -87,6 +92,8 @@ class URDFModel:
         path, link = [], tip
         while link != base:
             joint = parent_joint.get(link)
+            if len(path) > len(self.joints):        # walked round a loop of joints
+                raise ProbcalError(self.file, _loop_message(self.joints))
             if joint is None:
                 above = _ancestors(parent_joint, base)
                 hint = (f"; {tip!r} is above {base!r} (swap --base and --tip)"
@@ -172,12 +179,40 @@ def parse_urdf(text: str, file: str = "<urdf>") -> URDFModel:
                                f"({child_of[j.child]!r} and {j.name!r})")
         child_of[j.child] = j.name
         joints.append(j)
-    model = URDFModel(name=root.get("name") or "robot", links=tuple(links),
-                      joints=tuple(joints), file=file)
-    roots = [link for link in links if link not in child_of]
-    if not roots:
-        raise ProbcalError(file, "the joints form a loop (no root link)")
-    return model
+    if _find_loop(joints):
+        raise ProbcalError(file, _loop_message(joints))
+    return URDFModel(name=root.get("name") or "robot", links=tuple(links),
+                     joints=tuple(joints), file=file)
+
+
+def _find_loop(joints) -> list[URDFJoint] | None:
+    """The joints of a loop (each one's parent the next one's child, from the first one in
+    ``joints``' order), or None for a forest.
+
+    Walks up from every link (each link has at most one parent joint), so every loop,
+    not only one without a root link, is found; O(number of joints)."""
+    order = {id(j): k for k, j in enumerate(joints)}
+    parent_joint = {j.child: j for j in joints}
+    done = set()                               # links known to lead up to a root
+    for start in parent_joint:
+        path, on_path, link = [], set(), start
+        while link in parent_joint and link not in done and link not in on_path:
+            on_path.add(link)
+            path.append(parent_joint[link])
+            link = path[-1].parent
+        if link in on_path:
+            loop = path[next(k for k, j in enumerate(path) if j.child == link):][::-1]
+            first = min(range(len(loop)), key=lambda k: order[id(loop[k])])
+            return loop[first:] + loop[:first]
+        done |= on_path
+    return None
+
+
+def _loop_message(joints) -> str:
+    loop = _find_loop(joints) or []
+    steps = "".join(f" -[{j.name}]-> {j.child}" for j in loop)
+    where = f": {loop[0].parent}{steps}" if loop else ""
+    return f"the joints form a loop{where} (a URDF must be a tree)"
 
 
 def _parse_joint(el, file) -> URDFJoint:
@@ -210,6 +245,11 @@ def _parse_joint(el, file) -> URDFJoint:
         if jtype != "continuous" and lim is not None:
             lo = _numbers(lim, "lower", 1, (0.0,), name, file)[0]
             hi = _numbers(lim, "upper", 1, (0.0,), name, file)[0]
+            if lo > hi:
+                absent = None in (lim.get("lower"), lim.get("upper"))
+                raise ProbcalError(file, f"joint {name!r}: <limit lower={lim.get('lower')!r} "
+                                   f"upper={lim.get('upper')!r}> has lower > upper"
+                                   f"{' (an absent bound is 0)' if absent else ''}")
             if lo < hi:
                 limits = (float(lo), float(hi))
     mimic_el = el.find("mimic")
@@ -236,7 +276,7 @@ def _numbers(el, attr, count, default, joint, file) -> np.ndarray:
 
 def _ancestors(parent_joint, link) -> list[str]:
     out = []
-    while link in parent_joint:
+    while link in parent_joint and len(out) <= len(parent_joint):   # bounded: loops
         link = parent_joint[link].parent
         out.append(link)
     return out

@@ -1,4 +1,7 @@
 """URDF parsing, URDF forward kinematics and the URDF -> DH conversion."""
+import re
+import signal
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -6,10 +9,11 @@ import pandas as pd
 import pytest
 from scipy.optimize import least_squares
 
+from probcal.cli import main
 from probcal.errors import ProbcalError
 from probcal.model.kinematics import forward
 from probcal.spatial import rot_y, rot_z, rpy_to_matrix
-from probcal.urdf import parse_urdf, read_urdf, urdf_chain, urdf_forward, zero_axes
+from probcal.urdf import URDFModel, parse_urdf, read_urdf, urdf_chain, urdf_forward, zero_axes
 
 ROOT = Path(__file__).resolve().parents[1]
 TIAGO = ROOT / "datasets" / "tiago"
@@ -32,6 +36,37 @@ def make_urdf(joints, name="synth", extra=""):
             f'<child link="l{i + 1}"/><origin xyz="{_fmt(xyz)}" rpy="{_fmt(rpy)}"/>'
             f'{ax}{more}</joint>')
     return f'<?xml version="1.0"?><robot name="{name}">{links}{"".join(body)}{extra}</robot>'
+
+
+@contextmanager
+def deadline(seconds=20):
+    """Fail the block with TimeoutError instead of letting it hang (Unix, main thread)."""
+    def stop(*_):
+        raise TimeoutError(f"still running after {seconds} s")
+    old = signal.signal(signal.SIGALRM, stop)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def cyclic_tiago(folder) -> Path:
+    """A copy of tiago.urdf whose base_footprint_joint hangs base_link off the tool link:
+    a loop base_link -> ... -> wrist_ft_tool_link -> base_link (base_footprint is left alone)."""
+    text = TIAGO_URDF.read_text()
+    old = '<joint name="base_footprint_joint" type="fixed">\n    <parent link="base_footprint"/>'
+    assert old in text
+    path = Path(folder) / "cyclic.urdf"
+    path.write_text(text.replace(old, old.replace('"base_footprint"', '"wrist_ft_tool_link"')))
+    return path
+
+
+def cli(capsys, *args):
+    """(exit code, stderr) of ``probcal ARGS``."""
+    code = main([str(a) for a in args])
+    return code, capsys.readouterr().err.strip()
 
 
 def random_q(chain, rng, count=50):
@@ -157,6 +192,10 @@ def test_branch_is_no_chain():
     (make_urdf([("revolute", (0, 0, 0), (0, 0), (0, 0, 1), LIM)]), "joint 'j1': <origin rpy="),
     (make_urdf([("revolute", (0, 0, 0), (0, 0, 0), (0, 0, 1), '<limit lower="a" upper="1"/>')]),
      "joint 'j1': <limit lower='a'> is not a number"),
+    (make_urdf([("revolute", (0, 0, 0), (0, 0, 0), (0, 0, 1), '<limit lower="1" upper="-1"/>')]),
+     "joint 'j1': <limit lower='1' upper='-1'> has lower > upper$"),
+    (make_urdf([("prismatic", (0, 0, 0), (0, 0, 0), (0, 0, 1), '<limit lower="0.2"/>')]),
+     r"joint 'j1': <limit lower='0.2' upper=None> has lower > upper \(an absent bound is 0\)"),
     (make_urdf([("revolute", (0, 0, 0), (0, 0, 0), (0, 0, 0), LIM)]), "zero axis"),
     (make_urdf([("weird", (0, 0, 0), (0, 0, 0), (0, 0, 1), LIM)]), "unknown type 'weird'"),
     ('<robot name="r"><link name="a"/><joint name="j" type="fixed"><parent link="a"/>'
@@ -170,6 +209,82 @@ def test_parse_errors(text, match):
     with pytest.raises(ProbcalError, match=match) as e:
         parse_urdf(text, file="bad.urdf")
     assert str(e.value).startswith("bad.urdf: ")
+
+
+def test_equal_or_absent_limits_give_none():
+    def limits(lim, jtype="revolute"):
+        joint = (jtype, (0, 0, 0), (0, 0, 0), (0, 0, 1), lim)
+        return parse_urdf(make_urdf([joint])).joints[0].limits
+    assert limits('<limit lower="0.5" upper="0.5"/>') is None
+    assert limits('<limit effort="1" velocity="1"/>') is None          # both absent: 0, 0
+    assert limits("") is None
+    assert limits('<limit lower="1" upper="-1"/>', "continuous") is None   # ignored
+    assert limits('<limit upper="0.3"/>', "prismatic") == (0.0, 0.3)
+
+
+LOOP = ('<robot name="r"><link name="a"/><link name="b"/><link name="c"/><link name="d"/>'
+        '<joint name="ab" type="fixed"><parent link="a"/><child link="b"/></joint>'
+        '<joint name="bc" type="fixed"><parent link="b"/><child link="c"/></joint>'
+        '<joint name="cd" type="fixed"><parent link="c"/><child link="d"/></joint>'
+        '<joint name="db" type="fixed"><parent link="d"/><child link="b"/></joint></robot>')
+
+
+@pytest.mark.parametrize("text, loop", [
+    # a root link (a) exists, yet b -> c -> d -> b is a loop
+    (LOOP.replace('<joint name="ab" type="fixed"><parent link="a"/><child link="b"/></joint>',
+                  ""), "b -[bc]-> c -[cd]-> d -[db]-> b"),
+    # no root link at all: every link is some joint's child
+    (LOOP.replace('<joint name="ab" type="fixed"><parent link="a"/><child link="b"/>',
+                  '<joint name="ba" type="fixed"><parent link="b"/><child link="a"/>'),
+     "b -[bc]-> c -[cd]-> d -[db]-> b"),
+    ('<robot name="r"><link name="a"/><link name="b"/><joint name="aa" type="fixed">'
+     '<parent link="a"/><child link="a"/></joint></robot>', "a -[aa]-> a"),
+])
+def test_loop_is_a_one_line_error(text, loop):
+    with pytest.raises(ProbcalError, match="the joints form a loop") as e:
+        parse_urdf(text, file="loop.urdf")
+    msg = str(e.value)
+    assert msg.startswith("loop.urdf: ") and "\n" not in msg
+    if loop:
+        assert loop in msg
+
+
+def test_tiago_with_a_loop_names_it(tmp_path):
+    with deadline():
+        with pytest.raises(ProbcalError) as e:
+            read_urdf(cyclic_tiago(tmp_path))
+    msg = str(e.value)
+    assert msg.startswith(f"{tmp_path / 'cyclic.urdf'}: the joints form a loop")
+    assert "wrist_ft_tool_link -[base_footprint_joint]-> base_link" in msg
+    assert "torso_lift_link -[arm_1_joint]-> arm_1_link" in msg
+
+
+def test_walks_round_a_loop_stop():
+    """A URDFModel built without parse_urdf (which refuses loops) cannot hang either."""
+    model = parse_urdf(LOOP.replace('<joint name="db" type="fixed"><parent link="d"/>'
+                                    '<child link="b"/></joint>', ""), "loop.urdf")
+    ab, bc, cd = model.joints
+    looped = URDFModel(model.name, model.links, (ab, bc, cd, replace_parent(ab, "d")),
+                       file="loop.urdf")
+    with deadline():
+        with pytest.raises(ProbcalError, match="loop.urdf: the joints form a loop"):
+            looped.chain("a", "d")
+        with pytest.raises(ProbcalError, match="loop.urdf: the joints form a loop"):
+            URDFModel("r", ("c",), (replace_parent(bc, "c"),), file="loop.urdf").root
+
+
+def replace_parent(joint, parent):
+    from dataclasses import replace
+    return replace(joint, parent=parent)
+
+
+def test_cli_from_urdf_with_a_loop(tmp_path, capsys):
+    with deadline():
+        code, err = cli(capsys, "model", "from-urdf", cyclic_tiago(tmp_path), "--base",
+                        "base_footprint", "--tip", "wrist_ft_tool_link", "--out",
+                        tmp_path / "arm.yaml")
+    assert code == 2 and "\n" not in err and "cyclic.urdf: the joints form a loop" in err
+    assert not (tmp_path / "arm.yaml").exists()
 
 
 def test_missing_file(tmp_path):
@@ -297,3 +412,72 @@ def test_units_and_name():
     d = chain.arm.to_dict()
     assert d["joints"][7]["d"] == pytest.approx(66.575)       # 46 + 7.85 + 12.725 mm
     assert d["joints"][0]["limits"] == pytest.approx([0.0, 350.0])
+
+
+# --- from-urdf: outputs and options -----------------------------------------------------
+TIP = ["--base", "base_footprint", "--tip", "wrist_ft_tool_link"]
+
+
+def test_from_urdf_refuses_to_write_its_input_or_one_file_twice(tmp_path, capsys, monkeypatch):
+    urdf = tmp_path / "robot.urdf"
+    urdf.write_text(TIAGO_URDF.read_text())
+    before = urdf.read_text()
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path / "sub")
+    for outs, match in [(["--out", urdf], "--out is the input URDF"),
+                        (["--out", "../robot.urdf"], "--out is the input URDF"),
+                        (["--out", "a.yaml", "--frames-out", urdf],
+                         "--frames-out is the input URDF"),
+                        (["--out", "f.yaml", "--frames-out", "../sub/f.yaml"],
+                         "--frames-out is --out")]:
+        code, err = cli(capsys, "model", "from-urdf", urdf, *TIP, *outs)
+        assert code == 2 and match in err and "\n" not in err, (outs, err)
+    assert urdf.read_text() == before
+    assert not list((tmp_path / "sub").iterdir())
+
+
+def test_from_urdf_out_under_a_file_or_a_directory(tmp_path, capsys):
+    (tmp_path / "somefile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    arm = tmp_path / "arm.yaml"
+    arm.write_text("earlier\n")
+    for outs, match in [(["--out", tmp_path / "somefile" / "x.yaml"], "somefile is a file"),
+                        (["--out", tmp_path / "somefile" / "a" / "x.yaml"],
+                         "somefile is a file"),
+                        (["--out", tmp_path / "adir"], "--out is a directory"),
+                        (["--out", arm, "--frames-out", tmp_path / "somefile" / "f.yaml"],
+                         "--frames-out: .*somefile is a file"),
+                        (["--out", arm, "--frames-out", tmp_path / "adir"],
+                         "--frames-out is a directory")]:
+        code, err = cli(capsys, "model", "from-urdf", TIAGO_URDF, *TIP, *outs)
+        assert code == 2 and "\n" not in err and "Error" not in err, (outs, err)
+        assert re.search(match, err), err
+    assert arm.read_text() == "earlier\n"                 # not overwritten by a failing run
+    assert list((tmp_path / "adir").iterdir()) == []
+
+
+@pytest.mark.parametrize("options, match", [
+    (["--frames-out", "f.yaml", "--marker-xyz", "1", "nan", "3"],
+     "--marker-xyz 1.0 nan 3.0: coordinates must be finite"),
+    (["--frames-out", "f.yaml", "--marker-xyz", "inf", "0", "0"], "--marker-xyz inf"),
+    (["--frames-out", "f.yaml", "--markers", "a", "b", "a"], "--markers: a given more than once"),
+    (["--markers", "a", "b"], "--markers without --frames-out"),
+    (["--marker-xyz", "1", "2", "3"], "--marker-xyz without --frames-out"),
+    (["--tracker", "q", "--marker-orientation"],
+     "--tracker, --marker-orientation without --frames-out"),
+])
+def test_from_urdf_frame_options_checked(tmp_path, capsys, monkeypatch, options, match):
+    monkeypatch.chdir(tmp_path)
+    code, err = cli(capsys, "model", "from-urdf", TIAGO_URDF, *TIP, "--out", "arm.yaml",
+                    *options)
+    assert code == 2 and err.startswith(f"probcal: error: {match}") and "\n" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_from_urdf_frames_defaults(tmp_path, capsys):
+    from probcal.dataset import read_yaml
+    code, _ = cli(capsys, "model", "from-urdf", TIAGO_URDF, *TIP, "--out", tmp_path / "a.yaml",
+                  "--frames-out", tmp_path / "new" / "f.yaml")
+    frames = read_yaml(tmp_path / "new" / "f.yaml")
+    assert code == 0 and list(frames["trackers"]) == ["poses"]
+    assert list(frames["markers"]) == ["poses"] and list(frames["markers"]["poses"]) == ["xyz"]

@@ -2,6 +2,7 @@
 checked by an independent URDF forward kinematics of the written file."""
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -13,7 +14,8 @@ from probcal.results import load_result
 from probcal.spatial import invert_transform
 from probcal.urdf import parse_urdf, urdf_chain, urdf_forward
 from probcal.urdf_export import calibrated_chain, calibrated_urdf_text
-from test_urdf import TIAGO_URDF, make_urdf, random_q, synthetic_cases
+from test_urdf import (TIAGO_URDF, cli, cyclic_tiago, deadline, make_urdf, random_q,
+                       synthetic_cases)
 
 CASES = {**synthetic_cases(), "tiago": None}
 
@@ -152,3 +154,47 @@ def test_cli_errors_are_one_line(tiago_result, capsys, tmp_path):
     assert main(["model", "to-urdf", str(tmp_path / "nope"), *base, "--tip",
                  "wrist_ft_tool_link", "--out", str(tmp_path / "y.urdf")]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+TIP = ["--base", "base_footprint", "--tip", "wrist_ft_tool_link"]
+
+
+@pytest.fixture
+def nominal_arm(tmp_path, capsys):
+    """An arm.yaml of TIAGo's chain straight from from-urdf (the nominal arm)."""
+    arm = tmp_path / "arm.yaml"
+    assert main(["model", "from-urdf", str(TIAGO_URDF), *TIP, "--out", str(arm)]) == 0
+    capsys.readouterr()
+    return arm
+
+
+def test_cli_to_urdf_with_a_loop(tmp_path, capsys, nominal_arm):
+    with deadline():
+        code, err = cli(capsys, "model", "to-urdf", nominal_arm, "--urdf",
+                        cyclic_tiago(tmp_path), *TIP, "--out", tmp_path / "cal.urdf")
+    assert code == 2 and "\n" not in err
+    assert "cyclic.urdf: the joints form a loop: wrist_ft_tool_link -[base_footprint_joint]->" \
+        in err
+    assert not (tmp_path / "cal.urdf").exists()
+
+
+def test_cli_to_urdf_bad_out_is_one_line(tmp_path, capsys, nominal_arm):
+    (tmp_path / "somefile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "result").mkdir()
+    before = nominal_arm.read_text()
+    for result, out, match in [
+            (nominal_arm, tmp_path / "somefile" / "x.urdf", "--out: .*somefile is a file"),
+            (nominal_arm, tmp_path / "adir", "--out is a directory"),
+            (nominal_arm, nominal_arm, "--out is RESULT"),
+            (tmp_path / "result", tmp_path / "result" / "arm.yaml",
+             "--out is inside the RESULT folder"),
+            (nominal_arm, TIAGO_URDF, "--out is the input URDF")]:
+        code, err = cli(capsys, "model", "to-urdf", result, "--urdf", TIAGO_URDF, *TIP,
+                        "--out", out)
+        assert code == 2 and "\n" not in err and re.search(match, err), (out, err)
+    assert nominal_arm.read_text() == before
+    assert list((tmp_path / "adir").iterdir()) == list((tmp_path / "result").iterdir()) == []
+    code, _ = cli(capsys, "model", "to-urdf", nominal_arm, "--urdf", TIAGO_URDF, *TIP,
+                  "--out", tmp_path / "new" / "cal.urdf")
+    assert code == 0 and (tmp_path / "new" / "cal.urdf").is_file()

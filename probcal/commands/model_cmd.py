@@ -34,9 +34,9 @@ def register(subparsers) -> None:
     p.add_argument("--frames-out", metavar="FRAMES.yaml",
                    help="also write nominal frames: the tracker frame taken as the BASE "
                         "link and each marker at the TIP link's origin (or --marker-xyz)")
-    p.add_argument("--tracker", default="poses", help="tracker name in --frames-out "
+    p.add_argument("--tracker", help="tracker name in --frames-out "
                    "(default: poses, the default tracker name of poses.csv)")
-    p.add_argument("--markers", nargs="+", default=["poses"], metavar="NAME",
+    p.add_argument("--markers", nargs="+", metavar="NAME",
                    help="marker names in --frames-out (default: poses)")
     p.add_argument("--marker-xyz", nargs=3, type=float, metavar=("X", "Y", "Z"),
                    help="nominal marker position in the TIP link, in the --units length")
@@ -106,19 +106,82 @@ def _tidy_pose(pose: dict, units: Units, tol: float = 1e-10) -> dict:
     return {k: [0.0 if abs(v) * scale[k] < tol else v for v in vals] for k, vals in pose.items()}
 
 
+def check_out(path, option: str, taken: dict) -> Path:
+    """``path`` given to ``option`` as a file to write, refused (ProbcalError) before any
+    work when it resolves to one of ``taken`` (description -> path: the inputs and the
+    other outputs), is a directory or lies under an existing file."""
+    path = Path(path)
+    resolved = path.resolve()
+    for what, other in taken.items():
+        if other is not None and resolved == Path(other).resolve():
+            raise ProbcalError(path, f"{option} is {what}; write it to another file")
+    if path.is_dir():
+        raise ProbcalError(path, f"{option} is a directory; give a file name")
+    for parent in resolved.parents:                 # the nearest existing one must be a folder
+        if parent.exists():
+            if not parent.is_dir():
+                raise ProbcalError(path, f"{option}: {parent} is a file, not a folder")
+            break
+    return path
+
+
+def make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ProbcalError(path, f"cannot create its folder ({e.strerror or e})") from None
+
+
+def _frame_options(args) -> tuple[str, list[str], np.ndarray | None]:
+    """(tracker, markers, marker xyz or None) of from-urdf, checked; they need --frames-out."""
+    given = [opt for opt, v in (("--tracker", args.tracker), ("--markers", args.markers),
+                                ("--marker-xyz", args.marker_xyz),
+                                ("--marker-orientation", args.marker_orientation or None))
+             if v is not None]
+    if given and not args.frames_out:
+        raise ProbcalError(None, f"{', '.join(given)} without --frames-out: they only go "
+                                 f"into the frames file")
+    markers = args.markers or ["poses"]
+    twice = sorted({m for m in markers if markers.count(m) > 1})
+    if twice:
+        raise ProbcalError(None, f"--markers: {', '.join(twice)} given more than once")
+    xyz = None if args.marker_xyz is None else np.asarray(args.marker_xyz, dtype=float)
+    if xyz is not None and not np.all(np.isfinite(xyz)):
+        raise ProbcalError(None, f"--marker-xyz {' '.join(map(str, args.marker_xyz))}: "
+                                 f"coordinates must be finite numbers")
+    return args.tracker or "poses", markers, xyz
+
+
 def run(args) -> int:
     from probcal import dataset as ds
     from probcal.urdf import read_urdf, urdf_chain
 
     units = parse_units(args.units)
+    tracker, markers, marker_xyz = _frame_options(args)
+    out = check_out(args.out, "--out", {"the input URDF": args.urdf})
+    frames_out = None
+    if args.frames_out:
+        frames_out = check_out(args.frames_out, "--frames-out",
+                               {"the input URDF": args.urdf, "--out": args.out})
     model = read_urdf(args.urdf)
     base = args.base or model.root
     chain = urdf_chain(model, base, args.tip, units=units, name=args.name,
                        hayati=not args.no_hayati)
-    for out in (args.out, args.frames_out):
-        if out:
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
-    ds.write_yaml_atomic(args.out, chain.arm.to_dict(units))
+    frames_data = None
+    if frames_out:
+        offset = np.eye(4)
+        if marker_xyz is not None:
+            offset[:3, 3] = marker_xyz * units.length_scale
+        marker2last = chain.tip2last @ offset
+        frames = ds.Frames(trackers={tracker: chain.base2dh},
+                           markers={m: marker2last.copy() for m in markers},
+                           point_markers=set() if args.marker_orientation else set(markers))
+        frames_data = {section: {name: _tidy_pose(pose, units) for name, pose in entries.items()}
+                       for section, entries in frames.to_dict(units).items()}
+    for path in (out, frames_out):
+        if path:
+            make_parent(path)
+    ds.write_yaml_atomic(out, chain.arm.to_dict(units))
     print(f"wrote {args.out}: {chain.arm.n} joints, {base} -> {args.tip} "
           f"({units.length}, {units.angle})")
     print(format_arm(chain.arm, units))
@@ -127,20 +190,11 @@ def run(args) -> int:
           f"{format_pose(chain.tip2last, units)}")
     for note in chain.notes:
         print(f"note: {note}")
-    if args.frames_out:
-        offset = np.eye(4)
-        if args.marker_xyz is not None:
-            offset[:3, 3] = np.asarray(args.marker_xyz) * units.length_scale
-        marker2last = chain.tip2last @ offset
-        frames = ds.Frames(trackers={args.tracker: chain.base2dh},
-                           markers={m: marker2last.copy() for m in args.markers},
-                           point_markers=set() if args.marker_orientation else set(args.markers))
-        data = {section: {name: _tidy_pose(pose, units) for name, pose in entries.items()}
-                for section, entries in frames.to_dict(units).items()}
-        ds.write_yaml_atomic(args.frames_out, data)
-        print(f"wrote {args.frames_out}: tracker {args.tracker!r} = {base} frame, "
-              f"markers {', '.join(args.markers)} at the {args.tip} "
-              f"{'origin' if args.marker_xyz is None else 'point --marker-xyz'}")
+    if frames_out:
+        ds.write_yaml_atomic(frames_out, frames_data)
+        print(f"wrote {args.frames_out}: tracker {tracker!r} = {base} frame, "
+              f"markers {', '.join(markers)} at the {args.tip} "
+              f"{'origin' if marker_xyz is None else 'point --marker-xyz'}")
     return 0
 
 
@@ -164,15 +218,16 @@ def run_to_urdf(args) -> int:
     from probcal.urdf import read_urdf, urdf_chain
     from probcal.urdf_export import write_calibrated_urdf
 
-    urdf, out = Path(args.urdf), Path(args.out)
-    if out.resolve() == urdf.resolve():
-        raise ProbcalError(out, "--out is the input URDF; write the calibrated copy elsewhere")
-    arm, frames = _load_arm_and_frames(Path(args.result))
+    urdf, result = Path(args.urdf), Path(args.result)
+    out = check_out(args.out, "--out", {"the input URDF": urdf, "RESULT": result})
+    if result.is_dir() and result.resolve() in out.resolve().parents:
+        raise ProbcalError(out, "--out is inside the RESULT folder; write the URDF elsewhere")
+    arm, frames = _load_arm_and_frames(result)
     units = arm.units
     model = read_urdf(urdf)
     base = args.base or model.root
     chain = urdf_chain(model, base, args.tip, units=units, hayati=not args.no_hayati)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    make_parent(out)
     cal = write_calibrated_urdf(urdf, chain, arm, out)
     L, A = units.length_scale, units.angle_scale
     print(f"wrote {out}: {len(cal.origins)} joint origins of {base} -> {args.tip} calibrated")
