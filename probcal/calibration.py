@@ -78,6 +78,8 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     (they span the range of J_F; ``probcal.graph.Measurements.wrench_span``).
     """
     t0 = time.perf_counter()
+    if robust_k is not None and not (np.isfinite(robust_k) and robust_k > 0):
+        raise CalibrationError(None, f"robust_k must be a finite number above 0, got {robust_k}")
     meas = measurements(dataset, methods)
     meas.wrench_span = wrench_span
     if start is not None and meas.methods == ["open-loop"]:
@@ -87,7 +89,7 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
                 not all(m in init.markers for _, m, _, _ in meas.pose_batches):
             init = _warm(initial_values(dataset, meas), start, dataset.arm, hold)
     else:
-        init = initial_values(dataset, meas)
+        init = _initial_values(dataset, meas)
         if start is not None:
             init = _warm(init, start, dataset.arm, hold)
     prior = prior_vector(dataset.arm, dh_prior_sigma)
@@ -105,6 +107,16 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     result.fit["joint_ranges"] = joint_ranges(dataset, meas.methods)
     result.fit["seconds"]["total"] = time.perf_counter() - t0
     return result
+
+
+def _initial_values(dataset: Dataset, meas) -> InitialValues:
+    """probcal.problem.initial_values, its errors naming the dataset when they name nothing."""
+    try:
+        return initial_values(dataset, meas)
+    except CalibrationError as e:
+        if e.file is None and dataset.path is not None:
+            raise CalibrationError(dataset.path, f"starting values: {e.message}") from None
+        raise
 
 
 def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,

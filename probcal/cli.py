@@ -15,8 +15,15 @@ COMMANDS = ("arms", "simulate", "calibrate", "evaluate", "model", "import", "bat
             "report")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (the subcommands' parsers are of this class too)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="probcal", description="Robot kinematic calibration with uncertainty.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
@@ -43,6 +50,10 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     except ProbcalError as e:
         print(f"probcal: error: {e}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("probcal: error: not enough memory for this run (fewer poses, candidates or "
+              "seeds per run)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("probcal: interrupted", file=sys.stderr)

@@ -73,7 +73,7 @@ import pandas as pd
 import yaml
 
 from probcal.errors import DatasetError
-from probcal.model.arm import Arm, ModelError
+from probcal.model.arm import Arm, ModelError, joints_differ
 from probcal.spatial import matrix_to_rpy, pose_to_transform
 from probcal.units import Units, UnitError
 
@@ -231,21 +231,61 @@ def write_csv_atomic(path: str | Path, df: pd.DataFrame, index: bool = False) ->
     write_text_atomic(Path(path), _csv_text(df, index=index))
 
 
-@contextmanager
-def atomic_folder(path: str | Path, marker: str = "arm.yaml") -> Iterator[Path]:
-    """Build a folder in a temporary sibling and move it to ``path`` when the block ends.
-
-    Yields the temporary folder to fill. On success an existing ``path`` is replaced
-    only after the new folder is complete; if the block raises, ``path`` is untouched
-    and the temporary folder removed. To avoid deleting unrelated data, an existing
-    non-empty folder without ``marker`` (default ``arm.yaml``) is never replaced.
-    """
+def check_replaceable(path: str | Path, marker: str = "arm.yaml", foreign: tuple = ()) -> None:
+    """Raise DatasetError unless :func:`atomic_folder` may write ``path`` (its rules)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise DatasetError(path, "exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not (path / marker).is_file():
         raise DatasetError(path, f"folder exists, is not empty and has no {marker}; "
                                  f"refusing to replace it")
+    for name, what in foreign:
+        if (path / name).is_file():
+            raise DatasetError(path, f"is {what} (it has {name}); refusing to replace it: "
+                                     f"write to another folder")
+
+
+#: the files of a dataset or result folder (FORMAT.md), which a single-file output must not be
+FOLDER_FILES = ("arm.yaml", "frames.yaml", "sensors.yaml", "poses.csv", "circles.csv",
+                "wrenches.csv", "parameters.csv", "covariance.csv", "residuals.csv", "fit.yaml")
+
+
+def check_output_file(path: str | Path, option: str = "--out") -> None:
+    """Raise ProbcalError unless a single output file may be written at ``path``: not a
+    folder, not below a file, and not one of the files of a dataset or result folder
+    (evaluate's errors.csv written over a result's parameters.csv, for example)."""
+    path = Path(path)
+    if path.is_dir():
+        raise DatasetError(path, f"{option} is a folder; give a file name")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise DatasetError(path, f"{option} cannot be written: {parent} is a file")
+            break
+    if path.name in FOLDER_FILES and (path.parent / "arm.yaml").is_file():
+        raise DatasetError(path, f"{option} would overwrite the {path.name} of the probcal "
+                                 f"folder {path.parent}; write elsewhere")
+
+
+#: what :func:`write` will not replace, and what :func:`probcal.results.write_result` will not
+NOT_A_DATASET = (("parameters.csv", "a calibration result"),)
+NOT_A_RESULT = tuple((f"{k}.csv", "a dataset") for k in ("poses", "circles", "wrenches"))
+
+
+@contextmanager
+def atomic_folder(path: str | Path, marker: str = "arm.yaml",
+                  foreign: tuple = ()) -> Iterator[Path]:
+    """Build a folder in a temporary sibling and move it to ``path`` when the block ends.
+
+    Yields the temporary folder to fill. On success an existing ``path`` is replaced
+    only after the new folder is complete; if the block raises, ``path`` is untouched
+    and the temporary folder removed. To avoid deleting unrelated data, an existing
+    non-empty folder without ``marker`` (default ``arm.yaml``) is never replaced, nor one
+    holding a file of ``foreign`` ((file name, what such a folder is) pairs: a dataset is
+    not replaced by a result, nor a result by a dataset).
+    """
+    path = Path(path)
+    check_replaceable(path, marker, foreign)
     token = uuid.uuid4().hex[:12]
     tmp = path.parent / f".{path.name}.tmp-{token}"
     try:
@@ -496,7 +536,9 @@ def _looks_like_joint(col: str, arm: Arm) -> str | None:
     return col if m and m.group(1) in stems else None
 
 
-def _read_header(file: Path) -> list[str]:
+def read_header(file: Path) -> list[str]:
+    """The first non-blank CSV row, stripped; one-line DatasetErrors if there is none or
+    the file cannot be read as UTF-8 CSV."""
     try:
         with open(file, newline="", encoding="utf-8-sig") as f:
             for row in csv.reader(f):
@@ -587,16 +629,58 @@ def _first_change(values: np.ndarray, ref: np.ndarray, ignore: np.ndarray | None
     return divmod(int(np.argmax(changed)), values.shape[1])
 
 
-def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
-    """Read and validate one measurement CSV into an SI DataFrame (canonical columns)."""
-    header = _read_header(file)
-    quat, extras = _check_columns(kind, header, arm, file)
-    text_cols = [c for c in ID_COLUMNS[kind] + NAME_COLUMNS if c in header]
-    numeric_cols = [c for c in _canonical(kind, arm, quat) if c in header and c not in text_cols]
+#: a reading beyond a joint's arm.yaml limits by more than this share of their width is an
+#: error (a wrong unit or a bad reading), not over-travel
+LIMIT_MARGIN = 0.1
+
+
+def _check_limits(q: np.ndarray, arm: Arm, file) -> None:
+    """Joint readings (file units, columns in arm order) within the limits arm.yaml states."""
+    for j, joint in enumerate(arm.joints):
+        if joint.limits is None:
+            continue
+        s = arm.units.length_scale if joint.is_prismatic else arm.units.angle_scale
+        lo, hi = joint.limits[0] / s, joint.limits[1] / s
+        m = LIMIT_MARGIN * (hi - lo)
+        bad = (q[:, j] < lo - m) | (q[:, j] > hi + m)
+        if bad.any():
+            i = int(np.argmax(bad))
+            unit = arm.units.length if joint.is_prismatic else arm.units.angle
+            raise DatasetError(file, f"joint {joint.name!r} reads {q[i, j]:.6g} {unit} at "
+                                     f"{_row(i)}, outside its limits [{lo:.6g}, {hi:.6g}] "
+                                     f"{unit} in arm.yaml (a wrong unit or a bad reading?)")
+
+
+def _check_pose_rows(df: pd.DataFrame, pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:
+    """The rows of one pose are one configuration (the same joint readings), each marker
+    of each tracker at most once."""
+    codes, _ = pd.factorize(pose)
+    _, first = np.unique(codes, return_index=True)
+    hit = _first_change(q, q[first[codes]])
+    if hit is not None:
+        i, j = hit
+        raise DatasetError(file, f"pose {pose.iloc[i]}: joint {arm.joint_names[j]!r} at "
+                                 f"{_row(i)} differs from the pose's first row, "
+                                 f"{_row(int(first[codes[i]]))} (the rows of one pose are "
+                                 f"one configuration)")
+    names = [df[c].astype(str) if c in df else pd.Series(["poses"] * len(df))
+             for c in NAME_COLUMNS]
+    key = pd.DataFrame({"pose": pose.astype(str).to_numpy(),
+                        **{c: n.to_numpy() for c, n in zip(NAME_COLUMNS, names)}})
+    dup = key.duplicated(keep="first").to_numpy()
+    if dup.any():
+        i = int(np.argmax(dup))
+        j = int(np.flatnonzero((key == key.iloc[i]).all(axis=1).to_numpy())[0])
+        raise DatasetError(file, f"pose {pose.iloc[i]}: tracker {key['tracker'].iloc[i]!r}, "
+                                 f"marker {key['marker'].iloc[i]!r} at {_row(i)} repeats "
+                                 f"{_row(j)} (one row per marker and pose)")
+
+
+def read_csv_checked(file: Path, **kwargs) -> pd.DataFrame:
+    """``pandas.read_csv(file, **kwargs)`` with one-line DatasetErrors for an empty,
+    malformed or unreadable file and for a header without data rows."""
     try:
-        df = pd.read_csv(file, header=0, names=header, encoding="utf-8-sig",
-                         dtype={c: str for c in text_cols}, keep_default_na=False,
-                         na_values={c: [""] for c in numeric_cols}, skipinitialspace=True)
+        df = pd.read_csv(file, **kwargs)
     except pd.errors.EmptyDataError:
         raise DatasetError(file, "file is empty") from None
     except (pd.errors.ParserError, ValueError) as e:
@@ -604,8 +688,20 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
         raise DatasetError(file, f"malformed CSV: {detail[:1].lower()}{detail[1:]}") from None
     except OSError as e:
         raise DatasetError(file, f"cannot read: {e.strerror or e}") from None
-    if df.empty:
+    if not len(df.index):
         raise DatasetError(file, "has a header but no data rows")
+    return df
+
+
+def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
+    """Read and validate one measurement CSV into an SI DataFrame (canonical columns)."""
+    header = read_header(file)
+    quat, extras = _check_columns(kind, header, arm, file)
+    text_cols = [c for c in ID_COLUMNS[kind] + NAME_COLUMNS if c in header]
+    numeric_cols = [c for c in _canonical(kind, arm, quat) if c in header and c not in text_cols]
+    df = read_csv_checked(file, header=0, names=header, encoding="utf-8-sig",
+                          dtype={c: str for c in text_cols}, keep_default_na=False,
+                          na_values={c: [""] for c in numeric_cols}, skipinitialspace=True)
 
     out = {}
     for c in ID_COLUMNS[kind]:
@@ -631,6 +727,9 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
             raise DatasetError(file, f"sweep {sweep.iloc[i]!r}: joint {arm.joint_names[j]!r} "
                                      f"changes at {_row(i)}; only the swept joint may change "
                                      f"within a sweep")
+    _check_limits(q, arm, file)
+    if kind == "poses":
+        _check_pose_rows(df, out["pose"], q, arm, file)
     if kind == "wrenches":
         hit = _first_change(q, q[:1])
         if hit is not None:
@@ -741,10 +840,9 @@ def load(path: str | Path) -> Dataset:
     if (root / "truth" / "arm.yaml").exists():
         truth_file = root / "truth" / "arm.yaml"
         truth_arm = _load_arm(truth_file, units)
-        if [(j.name, j.type) for j in truth_arm.joints] != \
-                [(j.name, j.type) for j in arm.joints]:
-            raise DatasetError(truth_file, f"joints ({_joint_list(truth_arm)}) do not match "
-                                           f"arm.yaml's ({_joint_list(arm)})")
+        differ = joints_differ(arm, truth_arm)
+        if differ:
+            raise DatasetError(truth_file, f"does not match arm.yaml: {differ}")
     if (root / "truth" / "frames.yaml").exists():
         f = root / "truth" / "frames.yaml"
         truth_frames = Frames.from_dict(read_yaml(f), units, f)
@@ -776,7 +874,7 @@ def write(dataset: Dataset, path: str | Path) -> None:
         texts["truth/arm.yaml"] = _dump_yaml(dataset.truth_arm.to_dict(units))
     if dataset.truth_frames is not None:
         texts["truth/frames.yaml"] = _dump_yaml(dataset.truth_frames.to_dict(units))
-    with atomic_folder(path) as tmp:
+    with atomic_folder(path, foreign=NOT_A_DATASET) as tmp:
         for name, text in texts.items():
             target = tmp / name
             target.parent.mkdir(exist_ok=True)

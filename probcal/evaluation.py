@@ -31,6 +31,7 @@ from probcal.analysis import prediction
 from probcal.analysis.ranges import count_outside, outside_ranges, ranges_in_units
 from probcal.analysis.metrics import error_summary, heldout_errors
 from probcal.errors import CalibrationError, DatasetError
+from probcal.model.arm import joints_differ
 from probcal.results import load_result
 from probcal.units import Units
 
@@ -152,10 +153,10 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
     poses_file = None if ds_path is None else ds_path / "poses.csv"
     if dataset.poses is None or len(dataset.poses) == 0:
         raise DatasetError(poses_file, "no tracker poses to evaluate on")
-    if list(dataset.arm.joint_names) != list(arm.joint_names):
+    differ = joints_differ(arm, dataset.arm)
+    if differ:
         raise DatasetError(None if ds_path is None else ds_path / "arm.yaml",
-                           f"joints {', '.join(dataset.arm.joint_names)} are not the "
-                           f"result's ({', '.join(arm.joint_names)})")
+                           f"not the result's arm: {differ}")
     frames = res["frames"]
     missing = sorted(set(dataset.poses["tracker"]) - set(frames.trackers)) + \
         sorted(set(dataset.poses["marker"]) - set(frames.markers))

@@ -20,15 +20,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from probcal import result_files as rf
 from probcal.analysis.ranges import ranges_in_units
-from probcal.dataset import (Frames, atomic_folder, read_yaml, write_csv_atomic,
-                             write_yaml_atomic)
+from probcal.dataset import (NOT_A_RESULT, Frames, atomic_folder, read_yaml,
+                             write_csv_atomic, write_yaml_atomic)
 from probcal.errors import DatasetError
-from probcal.model.arm import Arm
 from probcal.solve import Result
 from probcal.units import Units
-
-PARAMETER_COLUMNS = ["name", "nominal", "estimate", "std", "identifiable"]
 
 
 def _unit_scale(kinds, units: Units) -> np.ndarray:
@@ -76,7 +74,7 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
     """Write the result folder atomically in ``units`` (default: the nominal arm's)."""
     units = units or result.nominal_arm.units
     path = Path(path)
-    with atomic_folder(path) as tmp:
+    with atomic_folder(path, foreign=NOT_A_RESULT) as tmp:
         write_yaml_atomic(tmp / "arm.yaml", result.arm.with_units(units).to_dict(units))
         write_yaml_atomic(tmp / "frames.yaml", result_frames(result).to_dict(units))
         write_csv_atomic(tmp / "parameters.csv", parameters_in_units(result, units))
@@ -88,28 +86,39 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
     return path
 
 
-def load_result(path: str | Path) -> dict:
+def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
     """Read a result folder: arm (Arm, SI), frames (Frames, SI), parameters and covariance
-    (DataFrames in the files' units), residuals and fit when present."""
+    (DataFrames in the files' units), residuals and fit when present.
+
+    arm.yaml, parameters.csv and (unless ``frames_required`` is false: then no frames)
+    frames.yaml must be there; covariance.csv, residuals.csv and fit.yaml may be left
+    out, but a file that is there is validated: anything malformed, non-numeric, NaN or
+    inconsistent is a :class:`DatasetError` naming the file and what is wrong.
+    """
     path = Path(path)
     if not path.is_dir():
         raise DatasetError(path, "result folder does not exist")
     for f in ("arm.yaml", "parameters.csv"):
         if not (path / f).is_file():
             raise DatasetError(path / f, "missing: not a probcal result folder")
-    try:
-        arm = Arm.from_dict(read_yaml(path / "arm.yaml"))
-    except ValueError as e:
-        raise DatasetError(path / "arm.yaml", str(e)) from None
+    arm = rf.read_arm(path / "arm.yaml")
     out = {"arm": arm, "path": path}
-    frames_file = path / "frames.yaml"
-    out["frames"] = (Frames.from_dict(read_yaml(frames_file), arm.units, frames_file)
-                     if frames_file.is_file() and frames_file.stat().st_size else Frames())
-    out["parameters"] = pd.read_csv(path / "parameters.csv")
+    out["parameters"] = rf.read_parameters(path / "parameters.csv", arm)
     if (path / "covariance.csv").is_file():
-        out["covariance"] = pd.read_csv(path / "covariance.csv", index_col=0)
+        out["covariance"] = rf.read_covariance(path / "covariance.csv", out["parameters"])
     if (path / "residuals.csv").is_file():
-        out["residuals"] = pd.read_csv(path / "residuals.csv")
+        out["residuals"] = rf.read_residuals(path / "residuals.csv")
     if (path / "fit.yaml").is_file():
-        out["fit"] = read_yaml(path / "fit.yaml")
+        out["fit"] = rf.read_fit(path / "fit.yaml")
+    frames_file = path / "frames.yaml"
+    if frames_file.is_file():
+        out["frames"] = Frames.from_dict(read_yaml(frames_file), arm.units, frames_file)
+        rf.check_frames(out["frames"], out["parameters"], frames_file)
+    elif frames_required:
+        raise DatasetError(frames_file, "missing from the result folder: it holds the "
+                                        "estimated trackers and markers")
+    else:
+        out["frames"] = Frames()
     return out
+
+

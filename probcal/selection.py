@@ -72,6 +72,7 @@ import pandas as pd
 from probcal.calibration import calibrate
 from probcal.dataset import Dataset
 from probcal.errors import CalibrationError, ProbcalError
+from probcal.model.arm import joints_differ
 from probcal.solve import Result
 from probcal.units import Units
 
@@ -298,10 +299,10 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
         vfile = None if validation.path is None else str(validation.path)
         if validation.poses is None:
             raise CalibrationError(vfile, "the validation dataset has no poses.csv")
-        if list(validation.arm.joint_names) != list(dataset.arm.joint_names):
-            raise CalibrationError(vfile, f"the validation arm's joints "
-                                          f"({', '.join(validation.arm.joint_names)}) are not "
-                                          f"the training arm's")
+        differ = joints_differ(dataset.arm, validation.arm)
+        if differ:
+            raise CalibrationError(vfile, f"the validation arm is not the training arm: "
+                                          f"{differ}")
 
     fits: dict[Candidate, Result] = {}
     vf = 1.0

@@ -43,8 +43,13 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
         scaled = ", ".join(f"{m} x{k:.3g}" for m, k in fit["noise_scale"].items())
         lines.append(f"  stated noise scaled where the residuals were inconsistent with it: {scaled}")
     noise = "the scaled noise" if fit.get("noise_scale") else "the stated noise"
-    verdict = (f"consistent with {noise}" if 0.001 < fit["p_value"] < 0.999
-               else f"INCONSISTENT with {noise} (check sensors.yaml or outliers)")
+    if not fit["dof"] > 0:
+        verdict = ("not testable: no degrees of freedom left (as many parameters as "
+                   "measurements; add poses)")
+    elif 0.001 < fit["p_value"] < 0.999:
+        verdict = f"consistent with {noise}"
+    else:
+        verdict = f"INCONSISTENT with {noise} (check sensors.yaml or outliers)"
     lines.append(f"  chi-square {fit['chi2']:.1f} on {fit['dof']} dof (p = {fit['p_value']:.3g}): "
                  f"{verdict}")
     secs = fit["seconds"]

@@ -315,9 +315,27 @@ CASES = {
     "truth units differ": ({"truth__arm_yaml": ARM.replace("length: mm", "length: m")},
                            "truth/arm.yaml", ["differ from arm.yaml"]),
     "truth joints differ": ({"truth__arm_yaml": ARM.replace("name: j3", "name: k3")},
-                            "truth/arm.yaml", ["do not match"]),
+                            "truth/arm.yaml", ["does not match arm.yaml", "(j1, j2, k3)"]),
+    "truth joint type differs": ({"truth__arm_yaml": ARM.replace("prismatic", "revolute")},
+                                 "truth/arm.yaml", ["joint 'j2' is revolute, not prismatic"]),
     "truth frames": ({"truth__frames_yaml": "markers: [1, 2]\n"}, "truth/frames.yaml",
                      ["markers must be a mapping"]),
+    "arm unknown key": ({"arm_yaml": ARM.replace("units:", "unit:")}, "arm.yaml",
+                        ["unknown keys ['unit']"]),
+    "arm boolean": ({"arm_yaml": ARM.replace("d: 100.0", "d: true")}, "arm.yaml",
+                    ["j1", "d is not a number"]),
+    "arm three limits": ({"arm_yaml": ARM.replace("theta_offset: 0.0}", "theta_offset: 0.0, "
+                                                  "limits: [-90, 0, 90]}", 1)}, "arm.yaml",
+                         ["j1", "limits must be [low, high]"]),
+    "reading beyond limits": ({"arm_yaml": ARM.replace("theta_offset: 0.0}", "theta_offset: "
+                                                       "0.0, limits: [-100, 100]}", 1),
+                               "poses_csv": bad_row(POSES, 3, "j1", "1000")}, "poses.csv",
+                              ["joint 'j1' reads 1000 deg at data row 3",
+                               "outside its limits [-100, 100] deg", "wrong unit"]),
+    "pose rows disagree": ({"poses_csv": bad_row(POSES, 2, "j1", "91")}, "poses.csv",
+                           ["pose 0: joint 'j1' at data row 2", "data row 1"]),
+    "pose marker twice": ({"poses_csv": POSES + "1,45,50,1,2,3,4,0,0,0,2,t1,m1\n"},
+                          "poses.csv", ["pose 1", "marker 'm1' at data row 4 repeats data row 3"]),
 }
 
 
@@ -384,7 +402,8 @@ def random_dataset(units: Units, seed=0) -> Dataset:
                      Joint("j2", "prismatic", a=0.02, alpha=-0.3, limits=(0.0, 0.4)),
                      Joint("j3", a=0.43, beta=0.01, theta_offset=-0.2)), units)
     n = 12
-    q = rng.uniform(-2, 2, size=(n, 3))
+    q = np.repeat(rng.uniform(-2, 2, size=(n // 2, 3)), 2, axis=0)   # two markers a pose
+    q[:, 1] = np.abs(q[:, 1]) / 5.0                                   # within j2's limits
     quat = rng.normal(size=(n, 4))
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     poses = pd.DataFrame({"pose": np.arange(n) // 2, "j1": q[:, 0], "j2": q[:, 1], "j3": q[:, 2],
@@ -485,7 +504,8 @@ def test_hand_written_folder_round_trips(folder, tmp_path):
 
 def test_write_does_not_mutate_and_fills_names(tmp_path):
     ds = random_dataset(Units("mm", "deg"))
-    ds.poses = ds.poses.drop(columns=["tracker", "marker"])
+    one = ds.poses[ds.poses["marker"] == "a"].reset_index(drop=True)   # one marker a pose
+    ds.poses = one.drop(columns=["tracker", "marker"])
     before = ds.poses.copy()
     write(ds, tmp_path / "out")
     pd.testing.assert_frame_equal(ds.poses, before)
@@ -635,27 +655,42 @@ def test_quaternions_are_normalised(tmp_path):
     np.testing.assert_allclose(quat_to_matrix(q[2]), rpy_to_matrix([0, 0, np.pi]), atol=1e-15)
 
 
-def test_load_20000_rows_is_fast(tmp_path):
-    rng = np.random.default_rng(7)
+def _big_dataset(n: int, rng) -> Dataset:
+    """random_dataset's arm with n poses and n circle points (readings within the limits)."""
     ds = random_dataset(SI)
-    n = 20000
+    lo, hi = ds.arm.limits().T
+    lo, hi = np.maximum(lo, -2), np.minimum(hi, 2)
     big = pd.DataFrame({"pose": np.arange(n),
-                        **{j: rng.uniform(-2, 2, n) for j in ds.arm.joint_names},
+                        **{j: rng.uniform(lo[k], hi[k], n)
+                           for k, j in enumerate(ds.arm.joint_names)},
                         "x": rng.normal(size=n), "y": rng.normal(size=n), "z": rng.normal(size=n),
                         "qw": np.ones(n), "qx": np.zeros(n), "qy": np.zeros(n), "qz": np.zeros(n),
                         "tracker": "lt", "marker": "a"})
     sweeps = np.repeat(ds.arm.joint_names, -(-n // 3))[:n]
     qc = np.tile([0.1, 0.2, 0.3], (n, 1))
-    qc[np.arange(n), np.searchsorted(ds.arm.joint_names, sweeps)] = rng.uniform(-2, 2, n)
+    col = np.searchsorted(ds.arm.joint_names, sweeps)
+    qc[np.arange(n), col] = rng.uniform(lo[col], hi[col])
     circles = pd.DataFrame({"sweep": sweeps, "pose": np.arange(n),
                             **{j: qc[:, k] for k, j in enumerate(ds.arm.joint_names)},
                             "x": rng.normal(size=n), "y": rng.normal(size=n),
                             "z": rng.normal(size=n), "tracker": "c", "marker": "a"})
     ds.poses, ds.circles = big, circles
-    write(ds, tmp_path / "big")
-    t = time.perf_counter()
-    back = load(tmp_path / "big")
-    elapsed = time.perf_counter() - t
-    assert len(back.poses) == n and len(back.circles) == n
-    np.testing.assert_array_equal(back.poses["x"], big["x"])
-    assert elapsed < 2.0, f"loading 2 x 20000 rows took {elapsed:.2f} s"
+    return ds
+
+
+def test_load_time_grows_linearly_with_rows(tmp_path):
+    """20000 rows load as they were written, in about 10x the time of 2000 (linear; a
+    ratio in one process, not an absolute time)."""
+    rng = np.random.default_rng(7)
+    times = {}
+    for n in (2000, 20000):
+        ds = _big_dataset(n, rng)
+        write(ds, tmp_path / f"big{n}")
+        load(tmp_path / f"big{n}")                          # warm caches and imports
+        t = time.perf_counter()
+        back = load(tmp_path / f"big{n}")
+        times[n] = time.perf_counter() - t
+        assert len(back.poses) == n and len(back.circles) == n
+        np.testing.assert_array_equal(back.poses["x"], ds.poses["x"])
+    ratio = times[20000] / times[2000]
+    assert ratio < 30, f"10x the rows took {ratio:.1f}x the time (linear: about 10)"

@@ -72,6 +72,21 @@ def test_bad_input_is_one_line_error(folders, capsys, tmp_path):
     assert main(["evaluate", str(result), str(other)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "arm.yaml" in err and "not the result's" in err
+    # the same joint names, one of another type
+    import shutil
+    import yaml
+    shutil.copytree(test, tmp_path / "typed")
+    shutil.rmtree(tmp_path / "typed" / "truth")
+    arm = yaml.safe_load((tmp_path / "typed" / "arm.yaml").read_text())
+    arm["joints"][1]["type"] = "prismatic"
+    (tmp_path / "typed" / "arm.yaml").write_text(yaml.safe_dump(arm))
+    assert main(["evaluate", str(result), str(tmp_path / "typed")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"joint '{arm['joints'][1]['name']}' is prismatic, not " \
+        "revolute" in err, err
+    assert main(["calibrate", str(train), "--out", str(tmp_path / "r"), "--model", "auto",
+                 "--validation", str(tmp_path / "typed")]) == 2
+    assert "the validation arm is not the training arm" in capsys.readouterr().err
     assert main(["evaluate", str(tmp_path / "nothing"), str(test)]) == 2
     err = capsys.readouterr().err.strip()
     assert "result folder does not exist" in err and "Traceback" not in err

@@ -137,7 +137,7 @@ def test_kabsch_degenerate_point_sets_raise(A):
 
 def test_kabsch_collinear_targets_raise():
     A = np.random.default_rng(2).normal(size=(5, 3))
-    with pytest.raises(CalibrationError, match="B_points are collinear"):
+    with pytest.raises(CalibrationError, match="the measured points are collinear"):
         kabsch(A, np.outer(np.arange(5.0), [0, 0, 1.0]))
 
 

@@ -1,6 +1,5 @@
 """Fused methods: a method whose stated noise is too small is scaled to its residuals
 (probcal.reweight), consistent ones never; the summary and the report say so."""
-import numpy as np
 import pytest
 from scipy import stats
 

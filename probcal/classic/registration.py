@@ -44,17 +44,18 @@ def kabsch(A_points, B_points, weights=None) -> np.ndarray:
     if w.shape != (len(A),) or not np.all(np.isfinite(w)) or np.any(w < 0):
         raise ValueError("weights must be (N,) finite and non-negative")
     if np.count_nonzero(w) < 3:
-        raise CalibrationError(None, f"registration needs at least 3 points with positive "
-                                     f"weight, got {np.count_nonzero(w)}")
+        raise CalibrationError(None, f"registration needs at least 3 points (poses) with "
+                               f"positive weight, got {np.count_nonzero(w)}")
     w = w / w.sum()
     ca, cb = w @ A, w @ B
     Ac, Bc = A - ca, B - cb
     sw = np.sqrt(w)[:, None]
-    for name, X in (("A_points", Ac), ("B_points", Bc)):
+    for name, X in (("the model's points", Ac), ("the measured points", Bc)):
         s = np.linalg.svd(sw * X, compute_uv=False)
         if s[0] == 0.0 or s[1] <= COLLINEAR_TOL * s[0]:
             raise CalibrationError(None, f"registration: {name} are collinear (or coincident); "
-                                         f"need at least 3 non-collinear points")
+                                         f"need at least 3 non-collinear points (poses that "
+                                         f"move the marker in more than one direction)")
     H = (w[:, None] * Ac).T @ Bc                  # sum w a b^T
     U, S, Vt = np.linalg.svd(H)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])

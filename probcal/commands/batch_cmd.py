@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+
+from probcal.commands.args import positive_float
 from probcal.simulate.profiles import PROFILES
 
 _EPILOG = """\
@@ -45,7 +47,7 @@ def _common(p) -> None:
                    help="items per Dask task (default: calibrate 1, simulate automatic)")
     p.add_argument("--robust", choices=["huber", "cauchy"],
                    help="per-measurement robust kernel against outliers")
-    p.add_argument("--robust-k", type=float, help="kernel width in whitened units")
+    p.add_argument("--robust-k", type=positive_float, help="kernel width in whitened units")
     p.add_argument("--max-iterations", type=_positive, default=100)
     p.add_argument("--keep-errors", action="store_true",
                    help="on a re-run, do not retry rows with status error")

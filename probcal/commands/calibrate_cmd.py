@@ -4,7 +4,8 @@
 from __future__ import annotations
 
 from probcal.calibration import calibrate
-from probcal.dataset import load
+from probcal.commands.args import positive_float, positive_int
+from probcal.dataset import NOT_A_RESULT, check_replaceable, load
 from probcal.errors import ProbcalError
 from probcal.results import write_result
 from probcal.summary import summary_text
@@ -21,7 +22,7 @@ def register(sub):
                                      "(default: all present)")
     p.add_argument("--robust", choices=["huber", "cauchy"],
                    help="per-measurement robust kernel against outliers")
-    p.add_argument("--robust-k", type=float, help="kernel width in whitened units "
+    p.add_argument("--robust-k", type=positive_float, help="kernel width in whitened units "
                                                   "(default 1.345 (huber) / 2.385 (cauchy) "
                                                   "times sqrt(measurement dimension))")
     p.add_argument("--prior", metavar="LENGTH,ANGLE",
@@ -61,7 +62,7 @@ def register(sub):
     p.add_argument("--no-reweight", action="store_true",
                    help="when fusing, keep every method's stated noise even if its residuals "
                         "are inconsistent with it (default: scale such a method's noise)")
-    p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--max-iterations", type=positive_int, default=100)
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=run)
 
@@ -87,8 +88,16 @@ def _tolerance(text, units):
 def run(args) -> int:
     from probcal import selection
 
+    check_replaceable(args.out, foreign=NOT_A_RESULT)         # before the work, not after
+    if args.robust_k is not None and args.robust is None:
+        raise ProbcalError(None, "--robust-k needs --robust huber|cauchy")
     dataset = load(args.dataset)
-    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    methods = None
+    if args.methods is not None:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        if not methods:
+            raise ProbcalError(None, "--methods names no method (use any of open-loop, cpa, "
+                                     "jmm, comma-separated)")
     prior = _tolerance(args.prior, dataset.arm.units) if args.prior else None
     validation = load(args.validation) if args.validation else None
     kwargs = dict(robust=args.robust, robust_k=args.robust_k,
@@ -101,8 +110,13 @@ def run(args) -> int:
         dataset = selection.with_joint_sigma(dataset, sigma)
     elif args.joint_sigma is not None:
         from probcal.importers import parse_quantity
-        dataset = selection.with_joint_sigma(
-            dataset, parse_quantity(args.joint_sigma, "angle", dataset.arm.units.angle))
+        try:
+            sigma = parse_quantity(args.joint_sigma, "angle", dataset.arm.units.angle)
+        except ProbcalError as e:
+            raise ProbcalError(None, f"--joint-sigma: {e.message}") from None
+        if not sigma > 0:
+            raise ProbcalError(None, f"--joint-sigma must be positive, got {args.joint_sigma}")
+        dataset = selection.with_joint_sigma(dataset, sigma)
     if args.predictive_cv and prior is not None and args.model == "full":
         raise ProbcalError(None, "--predictive-cv cannot cross-validate the absolute --prior "
                                  "of --model full; use --model prior --prior LENGTH,ANGLE")

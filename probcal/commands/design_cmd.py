@@ -9,8 +9,9 @@ from probcal.analysis.observability import INDICES
 from probcal.arms import resolve_arm
 from probcal.design import (METHODS, candidate_configurations, design_poses,
                             write_configurations)
+from probcal.dataset import check_output_file
 from probcal.errors import ProbcalError
-from probcal.commands.args import positive_int
+from probcal.commands.args import nonnegative_int, positive_int
 
 _EPILOG = """\
 indices (larger is better; singular values s of the scaled identification Jacobian of m poses):
@@ -30,8 +31,8 @@ def _vector3(text: str) -> np.ndarray:
         v = np.array([float(p) for p in text.split(",")])
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y,Z numbers, got {text!r}") from None
-    if v.shape != (3,):
-        raise argparse.ArgumentTypeError(f"expected X,Y,Z (three numbers), got {text!r}")
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z (three finite numbers), got {text!r}")
     return v
 
 
@@ -53,7 +54,7 @@ def register(subparsers) -> None:
     p.add_argument("--index", choices=INDICES, default="O1", help="index to maximize (default O1)")
     p.add_argument("--method", choices=METHODS, default="greedy",
                    help="greedy additions, or greedy then best single swaps (default greedy)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the candidates (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed of the candidates (default 0)")
     p.add_argument("--marker", type=_vector3, default=None, metavar="X,Y,Z",
                    help="marker position in the last link frame, in the arm's length unit "
                         "(default: 0.1 m along the last joint's axis, 0.05 m off it)")
@@ -64,6 +65,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    check_output_file(args.out)
     arm = resolve_arm(args.arm)
     rng = np.random.default_rng(args.seed)
     candidates = candidate_configurations(arm, args.candidates, rng)

@@ -27,9 +27,11 @@ def register(sub):
 
 
 def run(args) -> int:
-    from probcal.dataset import load, write_csv_atomic
+    from probcal.dataset import check_output_file, load, write_csv_atomic
     from probcal.evaluation import evaluate
 
+    if args.out:
+        check_output_file(args.out)
     dataset = load(args.dataset)
     ev = evaluate(args.result, dataset, uncertainty=args.uncertainty)
     units = dataset.arm.units

@@ -24,7 +24,7 @@ def register(subparsers) -> None:
                     help="marker columns, e.g. p1=x1,y1,z1 (7 columns add qw,qx,qy,qz)")
     mk.add_argument("--marker-groups", choices=["auto"],
                     help="auto: every x<k>,y<k>,z<k> group is marker <prefix><k> (default)")
-    p.add_argument("--marker-prefix", default="p", help="name prefix for --marker-groups "
+    p.add_argument("--marker-prefix", default=None, help="name prefix for --marker-groups "
                    "auto (default p: markers p1, p2, ...)")
     p.add_argument("--tracker", default="tracker", help="tracker name (default tracker)")
     p.add_argument("--joint-map", nargs="+", default=[], metavar="JOINT=COLUMN",
@@ -52,23 +52,38 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from probcal import dataset as ds
     from probcal.arms import resolve_arm
+    from probcal.errors import ProbcalError
     from probcal.importers import import_wide, parse_joint_map, parse_quantity
 
     arm = resolve_arm(args.arm)
+    if args.markers and args.marker_prefix is not None:
+        raise ProbcalError(None, "--marker-prefix names the --marker-groups auto markers; "
+                                 "--markers names its own")
+    if not args.tracker.strip():
+        raise ProbcalError(None, "--tracker must name the tracker, got an empty name")
+    ds.check_replaceable(args.out, foreign=ds.NOT_A_DATASET)
+
+    def sigma(option, text, kind, unit):
+        try:
+            value = parse_quantity(text, kind, unit)
+        except ProbcalError as e:
+            raise ProbcalError(None, f"{option}: {e.message}") from None
+        if not value > 0:
+            raise ProbcalError(None, f"{option} must be positive, got {text}")
+        return value
+
     sensors = ds.default_sensors()
-    poses = dict(sensors.poses)
-    if args.position_sigma is not None:
-        poses["position_sigma"] = parse_quantity(args.position_sigma, "length",
-                                                 args.length_unit)
-    if args.orientation_sigma is not None:
-        poses["orientation_sigma"] = parse_quantity(args.orientation_sigma, "angle",
-                                                    args.angle_unit)
-    joints = dict(sensors.joints)
-    if args.joint_sigma is not None:
-        joints["sigma"] = parse_quantity(args.joint_sigma, "angle", args.angle_unit)
-    if args.prismatic_sigma is not None:
-        joints["prismatic_sigma"] = parse_quantity(args.prismatic_sigma, "length",
-                                                   args.length_unit)
+    poses, joints = dict(sensors.poses), dict(sensors.joints)
+    for option, text, section, key, kind, unit in (
+            ("--position-sigma", args.position_sigma, poses, "position_sigma", "length",
+             args.length_unit),
+            ("--orientation-sigma", args.orientation_sigma, poses, "orientation_sigma",
+             "angle", args.angle_unit),
+            ("--joint-sigma", args.joint_sigma, joints, "sigma", "angle", args.angle_unit),
+            ("--prismatic-sigma", args.prismatic_sigma, joints, "prismatic_sigma", "length",
+             args.length_unit)):
+        if text is not None:
+            section[key] = sigma(option, text, kind, unit)
     sensors = replace(sensors, poses=poses, joints=joints)
     frames = (ds.Frames.from_dict(ds.read_yaml(args.frames), arm.units, args.frames)
               if args.frames else None)
@@ -76,7 +91,8 @@ def run(args) -> int:
         args.csv, arm, args.out, sensors=sensors, frames=frames,
         markers=args.markers or "auto", joint_map=parse_joint_map(args.joint_map),
         tracker=args.tracker, length_unit=args.length_unit, angle_unit=args.angle_unit,
-        pose_column=args.pose_column, marker_prefix=args.marker_prefix,
+        pose_column=args.pose_column,
+        marker_prefix="p" if args.marker_prefix is None else args.marker_prefix,
         skip_nan=args.skip_nan)
     p = data.poses
     markers = list(dict.fromkeys(p["marker"]))

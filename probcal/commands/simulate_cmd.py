@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from probcal.commands.args import positive_int, units as units_arg
+from probcal.commands.args import nonnegative_int, positive_int, units as units_arg
 from probcal.errors import ProbcalError
 from probcal.simulate.profiles import PROFILES
 
@@ -43,7 +43,7 @@ def register(subparsers) -> None:
                    help="comma-separated, any of open-loop, cpa, jmm (default: all three)")
     p.add_argument("--profile", default="ideal", choices=PROFILES,
                    help="devices and noise (default: ideal; see below)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default: 0)")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="dataset folder to write (an existing dataset there is replaced)")
     g = p.add_argument_group("experiment")
@@ -80,7 +80,7 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from probcal.arms import resolve_arm
-    from probcal.dataset import write
+    from probcal.dataset import NOT_A_DATASET, check_replaceable, write
     from probcal.simulate import simulate, simulate_holdout
 
     arm = resolve_arm(args.arm)
@@ -102,6 +102,7 @@ def run(args) -> int:
         held_out = Path(args.holdout_out or f"{str(args.out).rstrip('/')}-holdout")
         if held_out.resolve() == Path(args.out).resolve():
             raise ProbcalError(None, f"--holdout-out {held_out} is the --out folder")
+        check_replaceable(held_out, foreign=NOT_A_DATASET)   # before anything is written
     write(ds, args.out)
     parts = []
     if ds.poses is not None:

@@ -166,6 +166,9 @@ class Arm:
         """
         if not isinstance(data, dict):
             raise ModelError("arm.yaml must be a mapping with name, units and joints")
+        extra = sorted(set(data) - {"name", "units", "joints"})
+        if extra:
+            raise ModelError(f"unknown keys {extra} (arm.yaml has name, units, joints)")
         units = Units.from_dict(data.get("units"))
         raw = data.get("joints")
         if not isinstance(raw, list) or not raw:
@@ -186,6 +189,8 @@ class Arm:
 
             def num(key, scale, default=0.0):
                 v = jd.get(key, default)
+                if isinstance(v, bool):
+                    raise ModelError(f"joint {name!r}: {key} is not a number ({v!r})")
                 try:
                     v = float(v)
                 except (TypeError, ValueError):
@@ -198,10 +203,14 @@ class Arm:
             if jd.get("limits") is not None:
                 lim = jd["limits"]
                 qs = L if jtype == "prismatic" else A
+                if not isinstance(lim, (list, tuple)) or len(lim) != 2 or \
+                        any(isinstance(v, bool) for v in lim):
+                    raise ModelError(f"joint {name!r}: limits must be [low, high], got {lim!r}")
                 try:
                     lo, hi = (float(lim[0]) * qs, float(lim[1]) * qs)
-                except (TypeError, ValueError, IndexError):
-                    raise ModelError(f"joint {name!r}: limits must be [low, high]") from None
+                except (TypeError, ValueError):
+                    raise ModelError(f"joint {name!r}: limits must be [low, high], got "
+                                     f"{lim!r}") from None
                 if not lo < hi:
                     raise ModelError(f"joint {name!r}: limits must have low < high")
                 limits = (lo, hi)
@@ -233,6 +242,17 @@ class Arm:
 
     def with_units(self, units: Units) -> "Arm":
         return replace(self, units=units)
+
+
+def joints_differ(arm: Arm, other: Arm) -> str | None:
+    """How ``other``'s joints differ from ``arm``'s (names, order, types), or None."""
+    if [j.name for j in other.joints] != [j.name for j in arm.joints]:
+        return (f"joints ({', '.join(other.joint_names)}) are not "
+                f"({', '.join(arm.joint_names)})")
+    for a, b in zip(arm.joints, other.joints):
+        if a.type != b.type:
+            return f"joint {b.name!r} is {b.type}, not {a.type}"
+    return None
 
 
 def param_scale(arm: Arm, units: Units) -> np.ndarray:

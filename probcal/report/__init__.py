@@ -160,6 +160,16 @@ def _check_dataset(dataset, res: dict, params: pd.DataFrame, methods: list) -> N
     if missing:
         raise DatasetError(dataset.path, f"has no data for method(s) {', '.join(missing)} "
                                          f"that the result used")
+    frames = res["frames"]              # the open-loop errors need every tracker and marker
+    open_loop = not methods or "open-loop" in methods
+    if open_loop and dataset.poses is not None and len(dataset.poses):
+        absent = sorted(set(map(str, dataset.poses["tracker"])) - set(frames.trackers)) + \
+            sorted(set(map(str, dataset.poses["marker"])) - set(frames.markers))
+        if absent:
+            raise DatasetError(res["path"] / "frames.yaml",
+                               f"has no frame for {', '.join(absent)}, which "
+                               f"{dataset.path / 'poses.csv'} uses: not the result of "
+                               f"this dataset")
 
 
 def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
@@ -222,7 +232,8 @@ def collect(result_dir, dataset_dir=None, progress: Progress = None) -> ReportDa
     sum of squares per method reproduces fit.yaml's ``chi2_measurements_before``. The
     dataset must be the one calibrated (same joints, nominal values and methods).
     """
-    res = load_result(result_dir)
+    # frames.yaml is needed only to recompute the open-loop errors with the dataset
+    res = load_result(result_dir, frames_required=dataset_dir is not None)
     arm = res["arm"]
     fit = dict(res.get("fit") or {})
     units = arm.units

@@ -247,7 +247,9 @@ def fig_chi_square(data):
     m = (x >= a) & (x <= b)
     ax.fill_between(x[m], dist.pdf(x[m]), color=AFTER, alpha=0.15,
                     label="consistent: 0.001 < p < 0.999")
-    p = fit.get("p_value", float(dist.sf(chi2)))
+    p = fit.get("p_value")
+    if p is None:                                   # fit.yaml may leave it out or null
+        p = float(dist.sf(chi2))
     ax.axvline(chi2, color=BAD if not (0.001 < p < 0.999) else AFTER, lw=2,
                label=f"observed {chi2:.1f} (p = {p:.3g})")
     ax.set_xlabel("χ² of the fit", fontsize=8)

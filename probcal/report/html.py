@@ -193,8 +193,9 @@ def _cards(data) -> str:
 def _fit_section(data, figures) -> str:
     fit = data.fit
     out = ['<section id="fit"><h2>Chi-square test of the fit</h2>']
-    if "chi2" not in fit:
-        out.append("<p>The result folder has no fit.yaml: no test available.</p></section>")
+    if fit.get("chi2") is None:
+        out.append("<p>The result folder has no fit.yaml: no test available.</p></section>"
+                   if not fit else "<p>fit.yaml gives no χ²: no test available.</p></section>")
         return "".join(out)
     text, cls = _verdict(fit.get("p_value"), _noise(fit))
     out.append(_noise_scale_text(fit))
@@ -211,8 +212,8 @@ def _fit_section(data, figures) -> str:
     for m in data.methods or list(after):
         n = rows_pm.get(m)
         d = dof_pm.get(m, n)
-        rb = math.sqrt(before[m] / d) if d and m in before else None
-        ra = math.sqrt(after[m] / d) if d and m in after else None
+        rb = math.sqrt(before[m] / d) if d and d > 0 and m in before else None
+        ra = math.sqrt(after[m] / d) if d and d > 0 and m in after else None
         rows.append([_e(m), str(int(n)) if n is not None else "", _num(before.get(m), ".4g"),
                      _num(after.get(m), ".4g"), _num(rb, ".3g"), _num(ra, ".3g")])
     out.append("<h3>Per method</h3>")
@@ -227,7 +228,8 @@ def _fit_section(data, figures) -> str:
                    f"before, {a['open-loop'] * mm:.4g} mm after calibration.</p>")
     pv = fit.get("predictive_variance")
     if pv and "factor" in pv:
-        s0 = math.sqrt(fit["chi2"] / fit["dof"]) if fit.get("dof") else float("nan")
+        s0 = math.sqrt(fit["chi2"] / fit["dof"]) if (fit.get("dof") or 0) > 0 \
+            else float("nan")
         within = " / ".join(f"{100 * v:.0f} %" for v in pv.get("within_1_2_3_sigma", []))
         out.append("<h3>Predicting new poses</h3>")
         out.append(f"<p>Variance factor s0 = √(χ²/dof) = {_num(s0, '.3g')}. "

@@ -1,0 +1,155 @@
+"""Command-line mistakes end in one line, exit 2, and never replace data of another kind:
+a dataset is not overwritten by a result (or a result by a dataset), options are checked
+before any work, and usage errors are one line too."""
+import shutil
+
+import pytest
+
+from probcal.cli import main
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "30",
+                 "--out", str(root / "D")]) == 0
+    assert main(["calibrate", str(root / "D"), "--out", str(root / "R"), "--quiet"]) == 0
+    return root
+
+
+def run(argv) -> int:
+    """main's exit status, argparse's usage errors (SystemExit) included."""
+    try:
+        return main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+def snapshot(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def one_line_error(capsys, *phrases):
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert err and "\n" not in err and "Traceback" not in err, err
+    for phrase in phrases:
+        assert phrase in err, err
+    return err
+
+
+def test_a_dataset_is_not_replaced_by_a_result_nor_a_result_by_a_dataset(folders, capsys):
+    D, R = folders / "D", folders / "R"
+    before_d, before_r = snapshot(D), snapshot(R)
+    assert main(["calibrate", str(D), "--out", str(D)]) == 2
+    one_line_error(capsys, f"{D}: is a dataset (it has poses.csv)")
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "5",
+                 "--out", str(R)]) == 2
+    one_line_error(capsys, f"{R}: is a calibration result (it has parameters.csv)")
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "5",
+                 "--out", str(D), "--holdout", "3", "--holdout-out", str(R)]) == 2
+    one_line_error(capsys, "is a calibration result")
+    (folders / "afile").write_text("x")
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "5",
+                 "--out", str(D), "--holdout", "3", "--holdout-out",
+                 str(folders / "afile")]) == 2
+    one_line_error(capsys, "exists and is not a folder")
+    assert snapshot(D) == before_d and snapshot(R) == before_r     # nothing was written
+    # a result replaces a result, a dataset a dataset
+    assert main(["calibrate", str(D), "--out", str(R), "--quiet"]) == 0
+
+
+@pytest.mark.parametrize("args, phrases", [
+    (["--robust-k", "1"], ["--robust-k needs --robust"]),
+    (["--robust", "huber", "--robust-k", "-1"], ["--robust-k", "finite number above 0"]),
+    (["--robust", "cauchy", "--robust-k", "nan"], ["--robust-k", "finite number above 0"]),
+    (["--methods", ""], ["--methods names no method"]),
+    (["--methods", " , "], ["--methods names no method"]),
+    (["--joint-sigma", "-0.1"], ["--joint-sigma must be positive, got -0.1"]),
+    (["--joint-sigma", "abc"], ["--joint-sigma: 'abc' is not an angle"]),
+    (["--max-iterations", "-5"], ["--max-iterations", "at least 1", "--help"]),
+    (["--prior", "1mm"], ["--prior must be LENGTH,ANGLE"]),
+    (["--no-such-option"], ["unrecognized arguments", "--help"]),
+])
+def test_calibrate_options_are_checked_first(folders, capsys, args, phrases):
+    out = folders / "R-opt"
+    assert run(["calibrate", str(folders / "D"), "--out", str(out)] + args) == 2
+    one_line_error(capsys, *phrases)
+    assert not out.exists()
+
+
+def test_usage_errors_are_one_line(folders, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--arm", "sarcos5", "--seed", "-1", "--out", str(folders / "x")])
+    assert e.value.code == 2
+    one_line_error(capsys, "--seed", "must be at least 0")
+    with pytest.raises(SystemExit):
+        main(["design", "--arm", "sarcos5", "--poses", "5", "--marker", "nan,0,0",
+              "--out", str(folders / "p.csv")])
+    one_line_error(capsys, "--marker", "three finite numbers")
+    with pytest.raises(SystemExit):
+        main(["nosuch"])
+    one_line_error(capsys, "invalid choice: 'nosuch'")
+
+
+def test_import_options_and_target(folders, capsys, tmp_path):
+    import numpy as np
+    import pandas as pd
+    from probcal.dataset import load
+    ds = load(folders / "D")
+    wide = ds.poses[ds.arm.joint_names + ["x", "y", "z"]].rename(
+        columns={"x": "x1", "y": "y1", "z": "z1"})
+    wide.to_csv(tmp_path / "w.csv", index=False)
+    base = ["import", "wide", str(tmp_path / "w.csv"), "--arm", str(folders / "D" / "arm.yaml")]
+    assert main(base + ["--out", str(tmp_path / "ok")]) == 0
+    capsys.readouterr()
+    for extra, phrases in ((["--position-sigma", "-1"], ["--position-sigma must be positive"]),
+                           (["--position-sigma", "0"], ["--position-sigma must be positive"]),
+                           (["--joint-sigma", "1mm"], ["--joint-sigma: '1mm' is not an angle"]),
+                           (["--tracker", " "], ["--tracker must name the tracker"]),
+                           (["--markers", "p1=x1,y1,z1", "--marker-prefix", "q"],
+                            ["--marker-prefix"])):
+        assert main(base + ["--out", str(tmp_path / "bad")] + extra) == 2
+        one_line_error(capsys, *phrases)
+        assert not (tmp_path / "bad").exists()
+    before = snapshot(folders / "R")
+    assert main(base + ["--out", str(folders / "R")]) == 2
+    one_line_error(capsys, "is a calibration result")
+    assert snapshot(folders / "R") == before
+    assert np.isfinite(pd.read_csv(tmp_path / "ok" / "poses.csv")["x"]).all()
+
+
+def test_too_few_poses_say_what_is_wrong(tmp_path, capsys):
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "1",
+                 "--out", str(tmp_path / "one")]) == 0
+    assert main(["calibrate", str(tmp_path / "one"), "--out", str(tmp_path / "r")]) == 2
+    one_line_error(capsys, str(tmp_path / "one"), "at least 3 points (poses)")
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "3",
+                 "--out", str(tmp_path / "three")]) == 0
+    assert main(["calibrate", str(tmp_path / "three"), "--out", str(tmp_path / "r3")]) == 0
+    assert "not testable: no degrees of freedom left" in capsys.readouterr().out
+    shutil.rmtree(tmp_path / "r3")
+
+
+def test_single_file_outputs_do_not_overwrite_a_folders_files(folders, capsys, tmp_path):
+    D, R = folders / "D", folders / "R"
+    before = snapshot(R)
+    (tmp_path / "afile").write_text("x")
+    for argv, phrases in (
+            (["evaluate", str(R), str(D), "--out", str(R / "parameters.csv")],
+             ["would overwrite the parameters.csv of the probcal folder"]),
+            (["evaluate", str(R), str(D), "--out", str(tmp_path / "afile" / "e.csv")],
+             ["is a file"]),
+            (["evaluate", str(R), str(D), "--out", str(tmp_path)], ["is a folder"]),
+            (["report", str(R), "--out", str(R / "arm.yaml")], ["would overwrite the arm.yaml"]),
+            (["report", str(R), "--out", str(tmp_path / "afile" / "r.html")], ["is a file"]),
+            (["report", str(R), "--out", str(tmp_path / "r.html"), "--png",
+              str(tmp_path / "afile")], ["--png must be a folder"]),
+            (["report", str(R), "--out", str(tmp_path / "r.html"), "--png", str(R)],
+             ["--png is a dataset or result folder"]),
+            (["design", "--arm", "sarcos5", "--poses", "5", "--out", str(D / "poses.csv")],
+             ["would overwrite the poses.csv"])):
+        assert run(argv) == 2, argv
+        one_line_error(capsys, *phrases)
+    assert snapshot(R) == before
