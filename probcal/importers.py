@@ -193,6 +193,7 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
         col = joint_cols[int(np.flatnonzero(np.isnan(q[row]))[0])]
         raise DatasetError(path, f"line {row + 2}, column {col!r}: missing joint reading "
                            f"(use --skip-nan to drop such poses)")
+    _check_limits(q, arm, joint_cols, units, path)
     blocks = []
     for m in mk:
         xyz = np.column_stack([numeric(c) for c in m.columns[:3]]) * units.length_scale
@@ -225,6 +226,26 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
         raise DatasetError(path, "no complete measurement left after dropping missing values")
     out = out.sort_values(["_row", "marker"], key=_marker_order(names), kind="stable")
     return out.drop(columns="_row").reset_index(drop=True)
+
+
+def _check_limits(q: np.ndarray, arm: Arm, joint_cols, units: Units, path) -> None:
+    """Readings (SI) within the arm's stated limits by dataset.LIMIT_MARGIN of their width,
+    as loading checks them: beyond is a wrong --angle-unit / --length-unit or a bad cell."""
+    from probcal.dataset import LIMIT_MARGIN
+
+    for j, joint in enumerate(arm.joints):
+        if joint.limits is None:
+            continue
+        lo, hi = joint.limits
+        m = LIMIT_MARGIN * (hi - lo)
+        bad = np.flatnonzero((q[:, j] < lo - m) | (q[:, j] > hi + m))
+        if bad.size:
+            s, unit = ((units.length_scale, units.length) if joint.is_prismatic
+                       else (units.angle_scale, units.angle))
+            raise DatasetError(path, f"line {bad[0] + 2}, column {joint_cols[j]!r}: "
+                               f"{q[bad[0], j] / s:.6g} {unit} is outside the limits of "
+                               f"joint {joint.name!r}, [{lo / s:.6g}, {hi / s:.6g}] {unit} "
+                               f"(a wrong unit or a bad reading?)")
 
 
 def _marker_order(names):

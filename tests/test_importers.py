@@ -214,3 +214,20 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
                  str(tmp_path / "d"), "--joint-map", "arm_1_joint=arm_one"]) == 2
     err = capsys.readouterr().err.strip()
     assert "missing columns arm_one" in err and "\n" not in err
+
+
+def test_readings_beyond_the_arms_limits_name_the_line(tmp_path):
+    """A reading far beyond arm.yaml's limits is a wrong unit or a bad cell: refused with
+    its CSV line; within 10 % of the range beyond a limit it is over-travel, accepted."""
+    arm = Arm("two", (Joint("j1", limits=(-1.0, 1.0)), Joint("j2", "prismatic",
+                                                           limits=(0.0, 40.0))), Units("m", "rad"))
+    ok = read_wide(small_wide(tmp_path, a=[0.1, 1.15, -1.19]), arm,
+                   joint_map={"j1": "a", "j2": "b"})
+    assert len(ok) == 6
+    csv = small_wide(tmp_path, a=[0.1, 57.3, 0.3])          # degrees read as radians
+    with pytest.raises(DatasetError, match=r"line 3, column 'a': 57.3 rad is outside the "
+                                           r"limits of joint 'j1', \[-1, 1\] rad"):
+        read_wide(csv, arm, joint_map={"j1": "a", "j2": "b"})
+    with pytest.raises(DatasetError, match=r"line 4, column 'b': 50000 mm .* \[0, 40000\] mm"):
+        read_wide(small_wide(tmp_path, b=[1.0, 2.0, 50.0e3]), arm.with_units(Units("mm", "rad")),
+                  joint_map={"j1": "a", "j2": "b"}, length_unit="mm")

@@ -54,7 +54,8 @@ def register(subparsers) -> None:
     p.add_argument("--index", choices=INDICES, default="O1", help="index to maximize (default O1)")
     p.add_argument("--method", choices=METHODS, default="greedy",
                    help="greedy additions, or greedy then best single swaps (default greedy)")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed of the candidates (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0,
+                   help="random seed of the candidates (default 0)")
     p.add_argument("--marker", type=_vector3, default=None, metavar="X,Y,Z",
                    help="marker position in the last link frame, in the arm's length unit "
                         "(default: 0.1 m along the last joint's axis, 0.05 m off it)")
