@@ -97,6 +97,22 @@ class Evaluation:
         lines.extend(f"note: {n}" for n in self.notes)
         return "\n".join(lines)
 
+    def plot(self, path, title: str = "") -> Path:
+        """PNG of the predicted uncertainty against the actual errors
+        (:func:`probcal.analysis.prediction.plot_coverage`), the poses inside and outside
+        the calibrated joint ranges apart when fit.yaml has them."""
+        if "mahalanobis2" not in self.errors:
+            raise CalibrationError(None, "no predicted uncertainty to plot ("
+                                         + ("; ".join(self.notes) or f"uncertainty "
+                                            f"{self.uncertainty!r}") + ")")
+        e = self.errors
+        if "outside_range" in e and (e["outside_range"] != "").any():
+            tables = {"inside the calibrated ranges": e[e["outside_range"] == ""],
+                      "outside them": e[e["outside_range"] != ""]}
+        else:
+            tables = {"held-out positions": e}
+        return prediction.plot_coverage(tables, path, title=title)
+
     def range_summary(self) -> dict | None:
         """Poses inside and outside the calibrated joint ranges: ``poses_outside``,
         ``poses``, ``joints`` (joint -> poses outside on it) and per group (``inside``,

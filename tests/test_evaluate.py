@@ -182,3 +182,16 @@ def test_bad_joint_ranges_in_fit_yaml_is_one_line_error(folders, capsys, tmp_pat
     ev = evaluate(r, load(test))
     assert "outside_range" not in ev.errors and ev.range_summary() is None
     assert "calibrated joint ranges" not in ev.text(load(test).arm.units)
+
+
+def test_cli_plot_is_a_png_and_needs_an_uncertainty(folders, tmp_path, capsys):
+    root, train, test, result = folders
+    png = tmp_path / "coverage.png"
+    assert main(["evaluate", str(result), str(test), "--plot", str(png)]) == 0
+    assert png.read_bytes().startswith(b"\x89PNG") and png.stat().st_size > 10_000
+    assert f"wrote {png}" in capsys.readouterr().out
+    assert main(["evaluate", str(result), str(test), "--plot", str(tmp_path / "n.png"),
+                 "--uncertainty", "none"]) == 2
+    assert "--plot draws the predicted uncertainty" in capsys.readouterr().err
+    assert not (tmp_path / "n.png").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["coverage.png"]      # no temporary left

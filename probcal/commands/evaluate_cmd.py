@@ -1,4 +1,4 @@
-"""probcal evaluate RESULT DATASET [--out errors.csv] [--uncertainty scaled|cv|stated|none]"""
+"""probcal evaluate RESULT DATASET [--out errors.csv] [--plot PNG] [--uncertainty scaled|cv|stated|none]"""
 from __future__ import annotations
 
 
@@ -16,6 +16,10 @@ def register(sub):
     p.add_argument("--out", help="CSV of every row's error, in the dataset's units, with "
                                  "outside_range naming the joints beyond the calibrated "
                                  "ranges (written atomically)")
+    p.add_argument("--plot", metavar="PNG",
+                   help="figure of the predicted 1-sigma against each actual error and of "
+                        "the Mahalanobis distances against chi(3), poses beyond the "
+                        "calibrated joint ranges apart (written atomically)")
     p.add_argument("--uncertainty", choices=("scaled", "cv", "stated", "none"),
                    default="scaled",
                    help="predicted covariance: the result's parameter covariance plus the "
@@ -28,10 +32,16 @@ def register(sub):
 
 def run(args) -> int:
     from probcal.dataset import check_output_file, load, write_csv_atomic
+    from probcal.errors import ProbcalError
     from probcal.evaluation import evaluate
 
     if args.out:
         check_output_file(args.out)
+    if args.plot:
+        check_output_file(args.plot, "--plot")
+        if args.uncertainty == "none":
+            raise ProbcalError(None, "--plot draws the predicted uncertainty: not with "
+                                     "--uncertainty none")
     dataset = load(args.dataset)
     ev = evaluate(args.result, dataset, uncertainty=args.uncertainty)
     units = dataset.arm.units
@@ -39,4 +49,7 @@ def run(args) -> int:
     if args.out:
         write_csv_atomic(args.out, ev.errors_in_units(units))
         print(f"wrote {args.out}")
+    if args.plot:
+        ev.plot(args.plot, title=f"{args.result} on {args.dataset}")
+        print(f"wrote {args.plot}")
     return 0
