@@ -174,6 +174,7 @@ def plot(df, table, params, out: Path) -> list[Path]:
     from scipy import stats
 
     from probcal.analysis.consistency import SIGMA_PROBABILITY
+    from probcal.plots import save_png_atomic
 
     ok = df[df["status"] == "ok"]
     sets = list(table["methods"])
@@ -194,8 +195,7 @@ def plot(df, table, params, out: Path) -> list[Path]:
     axes[0][0].set_ylabel("density")
     fig.tight_layout()
     files.append(out / "nees.png")
-    fig.savefig(files[-1], dpi=120)
-    plt.close(fig)
+    save_png_atomic(fig, files[-1], dpi=120)
     # coverage bars per parameter
     fig, axes = plt.subplots(len(sets), 1, figsize=(9, 2.3 * len(sets)), squeeze=False)
     for ax, ms in zip(axes[:, 0], sets):
@@ -213,8 +213,7 @@ def plot(df, table, params, out: Path) -> list[Path]:
     axes[0][0].legend(fontsize=7, loc="upper left", ncol=3)
     fig.tight_layout()
     files.append(out / "coverage.png")
-    fig.savefig(files[-1], dpi=120)
-    plt.close(fig)
+    save_png_atomic(fig, files[-1], dpi=120)
     # std ratios per parameter
     fig, axes = plt.subplots(len(sets), 1, figsize=(9, 2.3 * len(sets)), squeeze=False)
     for ax, ms in zip(axes[:, 0], sets):
@@ -235,8 +234,7 @@ def plot(df, table, params, out: Path) -> list[Path]:
     axes[0][0].legend(fontsize=7, loc="upper left", ncol=3)
     fig.tight_layout()
     files.append(out / "std_ratios.png")
-    fig.savefig(files[-1], dpi=120)
-    plt.close(fig)
+    save_png_atomic(fig, files[-1], dpi=120)
     return files
 
 

@@ -34,6 +34,7 @@ from probcal.calibration import calibrate  # noqa: E402
 from probcal.design import (candidate_configurations, measure_configurations,  # noqa: E402
                             with_poses)
 from probcal.online import run_online  # noqa: E402
+from probcal.plots import save_png_atomic  # noqa: E402
 from probcal.simulate.experiment import simulate  # noqa: E402
 
 COLORS = {"isam2": "tab:blue", "ekf": "tab:orange"}
@@ -131,7 +132,7 @@ def main(argv=None) -> int:
     fig.suptitle(f"{arm.name}: online calibration, estimate - truth with 2-sigma bands",
                  fontsize=11)
     fig.tight_layout()
-    fig.savefig(a.out, dpi=110)
+    save_png_atomic(fig, a.out)
     print(f"wrote {a.out}")
     return 0
 

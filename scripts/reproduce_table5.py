@@ -92,6 +92,7 @@ from probcal.classic.cpa import cpa_calibrate  # noqa: E402
 from probcal.classic.jmm import jmm_calibrate  # noqa: E402
 from probcal.classic.open_loop import OpenLoopLSQ  # noqa: E402
 from probcal.errors import CalibrationError, ProbcalError  # noqa: E402
+from probcal.plots import save_png_atomic  # noqa: E402
 from probcal.problem import (AXIS_TIE_LENGTH, AXIS_TIE_RATIO, initial_values,  # noqa: E402
                              measurements)
 from probcal.simulate import experiment, simulate  # noqa: E402
@@ -552,15 +553,7 @@ def plot_table5(results, path, title: str = "") -> Path:
     fig.suptitle(title or f"Table 5 over {len(results)} seed(s): each point a seed, bars the "
                           f"means")
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
-    return path
+    return save_png_atomic(fig, path)
 
 
 # --- error budget -----------------------------------------------------------------------

@@ -176,6 +176,8 @@ def plot(summary, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from probcal.plots import save_png_atomic
+
     files = []
     base = summary[(summary["sweep"] == "baseline") & (summary["kind"] == "mc")]
     for sweep, (label, _, _, affects) in SWEEPS.items():
@@ -210,8 +212,7 @@ def plot(summary, out: Path) -> list[Path]:
                      fontsize=10)
         fig.tight_layout()
         files.append(out / f"trade_{sweep}.png")
-        fig.savefig(files[-1], dpi=120)
-        plt.close(fig)
+        save_png_atomic(fig, files[-1], dpi=120)
     return files
 
 

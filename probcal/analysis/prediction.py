@@ -29,7 +29,6 @@ new within the training ranges, and out of range (extrapolation).
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -263,15 +262,8 @@ def plot_coverage(tables: dict, path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")   # written whole, then moved
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
-    return path
+    from probcal.plots import save_png_atomic
+    return save_png_atomic(fig, path)
 
 
 @dataclass
