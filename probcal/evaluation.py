@@ -174,11 +174,16 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
         raise DatasetError(None if ds_path is None else ds_path / "arm.yaml",
                            f"not the result's arm: {differ}")
     frames = res["frames"]
-    missing = sorted(set(dataset.poses["tracker"]) - set(frames.trackers)) + \
-        sorted(set(dataset.poses["marker"]) - set(frames.markers))
+    missing = [f"tracker {t!r}" for t in sorted(set(dataset.poses["tracker"])
+                                                 - set(frames.trackers))] + \
+        [f"marker {m!r}" for m in sorted(set(dataset.poses["marker"]) - set(frames.markers))]
     if missing:
+        methods = (res.get("fit") or {}).get("methods") or []
+        has = (f"it has trackers {', '.join(frames.trackers) or 'none'} and markers "
+               f"{', '.join(frames.markers) or 'none'}"
+               + (f", calibrated with {', '.join(methods)}" if methods else ""))
         raise CalibrationError(poses_file, f"the result {result_path} has no frame for "
-                                           f"{', '.join(missing)}")
+                                           f"{', '.join(missing)} ({has})")
     errors = heldout_errors(arm, frames, dataset.poses)
     summary = {"all": error_summary(errors)}
     if errors["marker"].nunique() > 1:

@@ -195,3 +195,16 @@ def test_cli_plot_is_a_png_and_needs_an_uncertainty(folders, tmp_path, capsys):
     assert "--plot draws the predicted uncertainty" in capsys.readouterr().err
     assert not (tmp_path / "n.png").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["coverage.png"]      # no temporary left
+
+
+def test_a_marker_the_result_has_no_frame_for_is_named(folders, tmp_path, capsys):
+    import shutil
+    root, train, test, result = folders
+    shutil.copytree(test, tmp_path / "other")
+    poses = pd.read_csv(tmp_path / "other" / "poses.csv")
+    poses["marker"] = poses["marker"].replace({"m2": "zz"})
+    poses.to_csv(tmp_path / "other" / "poses.csv", index=False)
+    assert main(["evaluate", str(result), str(tmp_path / "other")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "has no frame for marker 'zz'" in err
+    assert "markers m1, m2, calibrated with open-loop" in err, err
