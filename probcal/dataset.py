@@ -269,7 +269,7 @@ def check_output_file(path: str | Path, option: str = "--out") -> None:
 
 #: what :func:`write` will not replace, and what :func:`probcal.results.write_result` will not
 NOT_A_DATASET = (("parameters.csv", "a calibration result"),)
-NOT_A_RESULT = tuple((f"{k}.csv", "a dataset") for k in ("poses", "circles", "wrenches"))
+NOT_A_RESULT = tuple((f"{k}.csv", "a dataset") for k in MEASUREMENT_FILES)
 
 
 @contextmanager
@@ -634,21 +634,40 @@ def _first_change(values: np.ndarray, ref: np.ndarray, ignore: np.ndarray | None
 LIMIT_MARGIN = 0.1
 
 
-def _check_limits(q: np.ndarray, arm: Arm, file) -> None:
-    """Joint readings (file units, columns in arm order) within the limits arm.yaml states."""
+def beyond_limits(q_si: np.ndarray, arm: Arm) -> tuple[int, int] | None:
+    """(row, joint) of the first reading (SI, columns in arm order) beyond its joint's
+    stated limits by more than :data:`LIMIT_MARGIN` of their width, or None. Joints
+    without limits are not checked."""
     for j, joint in enumerate(arm.joints):
         if joint.limits is None:
             continue
-        s = arm.units.length_scale if joint.is_prismatic else arm.units.angle_scale
-        lo, hi = joint.limits[0] / s, joint.limits[1] / s
+        lo, hi = joint.limits
         m = LIMIT_MARGIN * (hi - lo)
-        bad = (q[:, j] < lo - m) | (q[:, j] > hi + m)
+        bad = (q_si[:, j] < lo - m) | (q_si[:, j] > hi + m)
         if bad.any():
-            i = int(np.argmax(bad))
-            unit = arm.units.length if joint.is_prismatic else arm.units.angle
-            raise DatasetError(file, f"joint {joint.name!r} reads {q[i, j]:.6g} {unit} at "
-                                     f"{_row(i)}, outside its limits [{lo:.6g}, {hi:.6g}] "
-                                     f"{unit} in arm.yaml (a wrong unit or a bad reading?)")
+            return int(np.argmax(bad)), j
+    return None
+
+
+def limits_text(arm: Arm, j: int, value_si: float, units: Units) -> str:
+    """'<value> <unit> is outside the limits of joint '<name>', [lo, hi] <unit>'."""
+    joint = arm.joints[j]
+    s, unit = ((units.length_scale, units.length) if joint.is_prismatic
+               else (units.angle_scale, units.angle))
+    lo, hi = joint.limits
+    return (f"{value_si / s:.6g} {unit} is outside the limits of joint {joint.name!r}, "
+            f"[{lo / s:.6g}, {hi / s:.6g}] {unit} (a wrong unit or a bad reading?)")
+
+
+def _check_limits(q: np.ndarray, arm: Arm, file) -> None:
+    """Joint readings (file units, columns in arm order) within the limits arm.yaml states."""
+    scale = np.array([arm.units.length_scale if j.is_prismatic else arm.units.angle_scale
+                      for j in arm.joints])
+    hit = beyond_limits(q * scale, arm)
+    if hit is not None:
+        i, j = hit
+        raise DatasetError(file, f"{_row(i)}: "
+                                 f"{limits_text(arm, j, q[i, j] * scale[j], arm.units)}")
 
 
 def _check_pose_rows(df: pd.DataFrame, pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:

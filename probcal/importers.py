@@ -229,23 +229,16 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
 
 
 def _check_limits(q: np.ndarray, arm: Arm, joint_cols, units: Units, path) -> None:
-    """Readings (SI) within the arm's stated limits by dataset.LIMIT_MARGIN of their width,
-    as loading checks them: beyond is a wrong --angle-unit / --length-unit or a bad cell."""
-    from probcal.dataset import LIMIT_MARGIN
+    """Readings (SI) within the arm's stated limits, as loading checks them
+    (:func:`probcal.dataset.beyond_limits`): beyond is a wrong --angle-unit /
+    --length-unit or a bad cell."""
+    from probcal.dataset import beyond_limits, limits_text
 
-    for j, joint in enumerate(arm.joints):
-        if joint.limits is None:
-            continue
-        lo, hi = joint.limits
-        m = LIMIT_MARGIN * (hi - lo)
-        bad = np.flatnonzero((q[:, j] < lo - m) | (q[:, j] > hi + m))
-        if bad.size:
-            s, unit = ((units.length_scale, units.length) if joint.is_prismatic
-                       else (units.angle_scale, units.angle))
-            raise DatasetError(path, f"line {bad[0] + 2}, column {joint_cols[j]!r}: "
-                               f"{q[bad[0], j] / s:.6g} {unit} is outside the limits of "
-                               f"joint {joint.name!r}, [{lo / s:.6g}, {hi / s:.6g}] {unit} "
-                               f"(a wrong unit or a bad reading?)")
+    hit = beyond_limits(q, arm)
+    if hit is not None:
+        i, j = hit
+        raise DatasetError(path, f"line {i + 2}, column {joint_cols[j]!r}: "
+                                 f"{limits_text(arm, j, q[i, j], units)}")
 
 
 def _marker_order(names):

@@ -330,8 +330,8 @@ CASES = {
     "reading beyond limits": ({"arm_yaml": ARM.replace("theta_offset: 0.0}", "theta_offset: "
                                                        "0.0, limits: [-100, 100]}", 1),
                                "poses_csv": bad_row(POSES, 3, "j1", "1000")}, "poses.csv",
-                              ["joint 'j1' reads 1000 deg at data row 3",
-                               "outside its limits [-100, 100] deg", "wrong unit"]),
+                              ["data row 3: 1000 deg is outside the limits of joint 'j1', "
+                               "[-100, 100] deg", "wrong unit"]),
     "pose rows disagree": ({"poses_csv": bad_row(POSES, 2, "j1", "91")}, "poses.csv",
                            ["pose 0: joint 'j1' at data row 2", "data row 1"]),
     "pose marker twice": ({"poses_csv": POSES + "1,45,50,1,2,3,4,0,0,0,2,t1,m1\n"},
