@@ -670,29 +670,26 @@ def _check_limits(q: np.ndarray, arm: Arm, file) -> None:
                                  f"{limits_text(arm, j, q[i, j] * scale[j], arm.units)}")
 
 
-def _check_pose_rows(df: pd.DataFrame, pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:
-    """The rows of one pose are one configuration (the same joint readings), each marker
-    of each tracker at most once."""
+#: rows of one pose whose readings of a joint differ by more than this (rad or m) are not
+#: one configuration: far above any reading noise, so rows read with their own noise pass
+POSE_SPREAD = 0.1
+
+
+def _check_pose_rows(pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:
+    """The rows of one pose (several markers) are one configuration: their joint readings
+    (file units) agree to :data:`POSE_SPREAD`."""
+    scale = np.array([arm.units.length_scale if j.is_prismatic else arm.units.angle_scale
+                      for j in arm.joints])
     codes, _ = pd.factorize(pose)
     _, first = np.unique(codes, return_index=True)
-    hit = _first_change(q, q[first[codes]])
-    if hit is not None:
-        i, j = hit
-        raise DatasetError(file, f"pose {pose.iloc[i]}: joint {arm.joint_names[j]!r} at "
-                                 f"{_row(i)} differs from the pose's first row, "
-                                 f"{_row(int(first[codes[i]]))} (the rows of one pose are "
-                                 f"one configuration)")
-    names = [df[c].astype(str) if c in df else pd.Series(["poses"] * len(df))
-             for c in NAME_COLUMNS]
-    key = pd.DataFrame({"pose": pose.astype(str).to_numpy(),
-                        **{c: n.to_numpy() for c, n in zip(NAME_COLUMNS, names)}})
-    dup = key.duplicated(keep="first").to_numpy()
-    if dup.any():
-        i = int(np.argmax(dup))
-        j = int(np.flatnonzero((key == key.iloc[i]).all(axis=1).to_numpy())[0])
-        raise DatasetError(file, f"pose {pose.iloc[i]}: tracker {key['tracker'].iloc[i]!r}, "
-                                 f"marker {key['marker'].iloc[i]!r} at {_row(i)} repeats "
-                                 f"{_row(j)} (one row per marker and pose)")
+    far = np.abs(q - q[first[codes]]) * scale > POSE_SPREAD
+    if far.any():
+        i, j = divmod(int(np.argmax(far)), q.shape[1])
+        raise DatasetError(file, f"pose {pose.iloc[i]}: joint {arm.joint_names[j]!r} reads "
+                                 f"{q[i, j]:.6g} at {_row(i)} but {q[first[codes[i]], j]:.6g} "
+                                 f"at {_row(int(first[codes[i]]))}: the rows of one pose are "
+                                 f"its markers at one configuration (give other poses other "
+                                 f"ids)")
 
 
 def read_csv_checked(file: Path, **kwargs) -> pd.DataFrame:
@@ -748,7 +745,7 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
                                      f"within a sweep")
     _check_limits(q, arm, file)
     if kind == "poses":
-        _check_pose_rows(df, out["pose"], q, arm, file)
+        _check_pose_rows(out["pose"], q, arm, file)
     if kind == "wrenches":
         hit = _first_change(q, q[:1])
         if hit is not None:

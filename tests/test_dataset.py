@@ -321,7 +321,7 @@ CASES = {
     "truth frames": ({"truth__frames_yaml": "markers: [1, 2]\n"}, "truth/frames.yaml",
                      ["markers must be a mapping"]),
     "arm unknown key": ({"arm_yaml": ARM.replace("units:", "unit:")}, "arm.yaml",
-                        ["unknown keys ['unit']"]),
+                        ["unknown keys ['unit'] and no units"]),
     "arm boolean": ({"arm_yaml": ARM.replace("d: 100.0", "d: true")}, "arm.yaml",
                     ["j1", "d is not a number"]),
     "arm three limits": ({"arm_yaml": ARM.replace("theta_offset: 0.0}", "theta_offset: 0.0, "
@@ -332,10 +332,9 @@ CASES = {
                                "poses_csv": bad_row(POSES, 3, "j1", "1000")}, "poses.csv",
                               ["data row 3: 1000 deg is outside the limits of joint 'j1', "
                                "[-100, 100] deg", "wrong unit"]),
-    "pose rows disagree": ({"poses_csv": bad_row(POSES, 2, "j1", "91")}, "poses.csv",
-                           ["pose 0: joint 'j1' at data row 2", "data row 1"]),
-    "pose marker twice": ({"poses_csv": POSES + "1,45,50,1,2,3,4,0,0,0,2,t1,m1\n"},
-                          "poses.csv", ["pose 1", "marker 'm1' at data row 4 repeats data row 3"]),
+    "pose rows disagree": ({"poses_csv": bad_row(POSES, 2, "j1", "120")}, "poses.csv",
+                           ["pose 0: joint 'j1' reads 120 at data row 2 but 90 at data row 1",
+                            "other ids"]),
 }
 
 
@@ -694,3 +693,18 @@ def test_load_time_grows_linearly_with_rows(tmp_path):
         np.testing.assert_array_equal(back.poses["x"], ds.poses["x"])
     ratio = times[20000] / times[2000]
     assert ratio < 30, f"10x the rows took {ratio:.1f}x the time (linear: about 10)"
+
+
+def test_rows_of_one_pose_may_carry_their_own_reading_noise(tmp_path):
+    """Markers of one pose read with slightly different joint values (an outside generator
+    that draws reading noise per row) load; repeated rows of a marker load too."""
+    noisy = bad_row(POSES, 2, "j1", "90.3")
+    noisy += "1,45,50,1,2.1,3,4,0,0,0,2,t1,m1\n"
+    root = make_folder(tmp_path / "ds", poses_csv=noisy)
+    ds = load(root)
+    assert len(ds.poses) == 4 and ds.poses["pose"].tolist() == [0, 0, 1, 1]
+
+
+def test_arm_yaml_may_carry_other_top_level_keys(tmp_path):
+    root = make_folder(tmp_path / "ds", arm_yaml=ARM + "description: a test arm\n")
+    assert load(root).arm.units == Units("mm", "deg")

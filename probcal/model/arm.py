@@ -167,8 +167,9 @@ class Arm:
         if not isinstance(data, dict):
             raise ModelError("arm.yaml must be a mapping with name, units and joints")
         extra = sorted(set(data) - {"name", "units", "joints"})
-        if extra:
-            raise ModelError(f"unknown keys {extra} (arm.yaml has name, units, joints)")
+        if extra and "units" not in data:    # a misspelt key (unit:) would read as m, rad
+            raise ModelError(f"unknown keys {extra} and no units (arm.yaml has name, units, "
+                             f"joints)")
         units = Units.from_dict(data.get("units"))
         raw = data.get("joints")
         if not isinstance(raw, list) or not raw:
