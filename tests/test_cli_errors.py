@@ -153,3 +153,25 @@ def test_single_file_outputs_do_not_overwrite_a_folders_files(folders, capsys, t
         assert run(argv) == 2, argv
         one_line_error(capsys, *phrases)
     assert snapshot(R) == before
+
+
+@pytest.mark.parametrize("argv, phrases", [
+    (["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--jmm-repeats", "3"],
+     ["--jmm-repeats: JMM options, but --methods has no jmm"]),
+    (["simulate", "--arm", "puma560", "--methods", "jmm", "--preload", "5"],
+     ["--preload", "puma560 has 6"]),
+    (["simulate", "--arm", "sarcos5", "--methods", "cpa", "--poses", "9"],
+     ["--poses: the open-loop poses"]),
+    (["simulate", "--arm", "sarcos5", "--methods", "jmm", "--cpa-points", "9"],
+     ["--cpa-points: a CPA option"]),
+])
+def test_options_without_effect_are_refused(tmp_path, capsys, argv, phrases):
+    assert run(argv + ["--out", str(tmp_path / "x")]) == 2
+    one_line_error(capsys, *phrases)
+    assert not (tmp_path / "x").exists()
+
+
+def test_prior_with_a_rung_that_ignores_it(folders, capsys):
+    assert run(["calibrate", str(folders / "D"), "--out", str(folders / "Rp"), "--model",
+                "offsets", "--prior", "1,0.5"]) == 2
+    one_line_error(capsys, "--prior has no effect with --model offsets")

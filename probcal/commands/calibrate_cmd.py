@@ -91,6 +91,9 @@ def run(args) -> int:
     check_replaceable(args.out, foreign=NOT_A_RESULT)         # before the work, not after
     if args.robust_k is not None and args.robust is None:
         raise ProbcalError(None, "--robust-k needs --robust huber|cauchy")
+    if args.prior is not None and args.model in ("frames", "offsets", "flange"):
+        raise ProbcalError(None, f"--prior has no effect with --model {args.model} (it is a "
+                                 f"prior for --model full, the tolerance of prior and auto)")
     dataset = load(args.dataset)
     methods = None
     if args.methods is not None:

@@ -93,6 +93,21 @@ def run(args) -> int:
                   nominal_frames="none" if args.no_nominal_frames else "rough", **given)
     if args.holdout_out is not None and args.holdout is None:
         raise ProbcalError(None, "--holdout-out needs --holdout N")
+    from probcal.simulate import parse_methods
+    methods = parse_methods(args.methods)
+    unused = [opt for opt, given in (("--jmm-repeats", args.jmm_repeats is not None),
+                                     ("--jmm-torque", args.jmm_torque is not None),
+                                     ("--preload", args.preload != 0.0)) if given]
+    if unused and "jmm" not in methods:
+        raise ProbcalError(None, f"{', '.join(unused)}: JMM options, but --methods has no jmm")
+    if args.preload != 0.0 and arm.n >= 6:
+        raise ProbcalError(None, f"--preload acts in the null space of J_F^T, which only arms "
+                                 f"with fewer than 6 joints have ({arm.name} has {arm.n})")
+    if args.cpa_points is not None and "cpa" not in methods:
+        raise ProbcalError(None, "--cpa-points: a CPA option, but --methods has no cpa")
+    if args.poses is not None and "open-loop" not in methods:
+        raise ProbcalError(None, "--poses: the open-loop poses, but --methods has no "
+                                 "open-loop")
     held = None
     if args.holdout is None:
         ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)
