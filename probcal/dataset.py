@@ -250,18 +250,25 @@ FOLDER_FILES = ("arm.yaml", "frames.yaml", "sensors.yaml", "poses.csv", "circles
                 "wrenches.csv", "parameters.csv", "covariance.csv", "residuals.csv", "fit.yaml")
 
 
-def check_output_file(path: str | Path, option: str = "--out") -> None:
-    """Raise ProbcalError unless a single output file may be written at ``path``: not a
-    folder, not below a file, and not one of the files of a dataset or result folder
-    (evaluate's errors.csv written over a result's parameters.csv, for example)."""
+def check_file_target(path: str | Path, option: str = "--out") -> None:
+    """Raise DatasetError unless a file can be written at ``path``: not a folder, and the
+    nearest existing parent a folder, not a file."""
     path = Path(path)
     if path.is_dir():
-        raise DatasetError(path, f"{option} is a folder; give a file name")
-    for parent in path.parents:
+        raise DatasetError(path, f"{option} is a directory; give a file name")
+    for parent in path.resolve().parents:         # the nearest existing one must be a folder
         if parent.exists():
             if not parent.is_dir():
-                raise DatasetError(path, f"{option} cannot be written: {parent} is a file")
+                raise DatasetError(path, f"{option}: {parent} is a file, not a folder")
             break
+
+
+def check_output_file(path: str | Path, option: str = "--out") -> None:
+    """Raise DatasetError unless a single output file may be written at ``path``
+    (:func:`check_file_target`) and it is not one of the files of a dataset or result
+    folder (evaluate's errors.csv written over a result's parameters.csv, for example)."""
+    path = Path(path)
+    check_file_target(path, option)
     if path.name in FOLDER_FILES and (path.parent / "arm.yaml").is_file():
         raise DatasetError(path, f"{option} would overwrite the {path.name} of the probcal "
                                  f"folder {path.parent}; write elsewhere")

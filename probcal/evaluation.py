@@ -200,7 +200,7 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
     if uncertainty == "none":
         return out
     try:
-        model = prediction.load_result_model(result_path)
+        model = prediction.load_result_model(result_path, loaded=res)
     except CalibrationError as e:
         out.notes.append(f"no predicted uncertainty: {e.message}")
         return out

@@ -141,7 +141,7 @@ def test_single_file_outputs_do_not_overwrite_a_folders_files(folders, capsys, t
              ["would overwrite the parameters.csv of the probcal folder"]),
             (["evaluate", str(R), str(D), "--out", str(tmp_path / "afile" / "e.csv")],
              ["is a file"]),
-            (["evaluate", str(R), str(D), "--out", str(tmp_path)], ["is a folder"]),
+            (["evaluate", str(R), str(D), "--out", str(tmp_path)], ["--out is a directory"]),
             (["report", str(R), "--out", str(R / "arm.yaml")], ["would overwrite the arm.yaml"]),
             (["report", str(R), "--out", str(tmp_path / "afile" / "r.html")], ["is a file"]),
             (["report", str(R), "--out", str(tmp_path / "r.html"), "--png",

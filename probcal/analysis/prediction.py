@@ -284,12 +284,13 @@ class ResultModel:
         return float(np.sqrt(chi2 / dof)) if chi2 is not None and dof else float("nan")
 
 
-def load_result_model(path) -> ResultModel:
+def load_result_model(path, loaded: dict | None = None) -> ResultModel:
     """Read a result folder for prediction: covariance.csv converted to SI by the kind of
-    each parameter (DH by the arm, frame x/y/z lengths, roll/pitch/yaw angles)."""
+    each parameter (DH by the arm, frame x/y/z lengths, roll/pitch/yaw angles).
+    ``loaded``: the folder as :func:`probcal.results.load_result` already read it."""
     from probcal.results import load_result
 
-    r = load_result(path)
+    r = loaded if loaded is not None else load_result(path)
     arm, frames = r["arm"], r["frames"]
     combined = (r.get("fit") or {}).get("combined") or []
     if combined:

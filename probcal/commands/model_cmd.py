@@ -110,18 +110,14 @@ def check_out(path, option: str, taken: dict) -> Path:
     """``path`` given to ``option`` as a file to write, refused (ProbcalError) before any
     work when it resolves to one of ``taken`` (description -> path: the inputs and the
     other outputs), is a directory or lies under an existing file."""
+    from probcal.dataset import check_file_target
+
     path = Path(path)
     resolved = path.resolve()
     for what, other in taken.items():
         if other is not None and resolved == Path(other).resolve():
             raise ProbcalError(path, f"{option} is {what}; write it to another file")
-    if path.is_dir():
-        raise ProbcalError(path, f"{option} is a directory; give a file name")
-    for parent in resolved.parents:                 # the nearest existing one must be a folder
-        if parent.exists():
-            if not parent.is_dir():
-                raise ProbcalError(path, f"{option}: {parent} is a file, not a folder")
-            break
+    check_file_target(path, option)
     return path
 
 
