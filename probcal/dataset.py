@@ -73,7 +73,7 @@ import pandas as pd
 import yaml
 
 from probcal.errors import DatasetError
-from probcal.model.arm import Arm, ModelError, joints_differ
+from probcal.model.arm import Arm, ModelError, joint_scales, joints_differ
 from probcal.spatial import matrix_to_rpy, pose_to_transform
 from probcal.units import Units, UnitError
 
@@ -250,17 +250,33 @@ FOLDER_FILES = ("arm.yaml", "frames.yaml", "sensors.yaml", "poses.csv", "circles
                 "wrenches.csv", "parameters.csv", "covariance.csv", "residuals.csv", "fit.yaml")
 
 
+def _check_parents(path: Path, option: str) -> None:
+    """The nearest existing parent of ``path`` must be a folder, not a file."""
+    for parent in path.resolve().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise DatasetError(path, f"{option}: {parent} is a file, not a folder")
+            break
+
+
 def check_file_target(path: str | Path, option: str = "--out") -> None:
     """Raise DatasetError unless a file can be written at ``path``: not a folder, and the
     nearest existing parent a folder, not a file."""
     path = Path(path)
     if path.is_dir():
         raise DatasetError(path, f"{option} is a directory; give a file name")
-    for parent in path.resolve().parents:         # the nearest existing one must be a folder
-        if parent.exists():
-            if not parent.is_dir():
-                raise DatasetError(path, f"{option}: {parent} is a file, not a folder")
-            break
+    _check_parents(path, option)
+
+
+def check_figure_folder(path: str | Path, option: str = "--png") -> None:
+    """Raise DatasetError unless figures can be written into the folder ``path``: not a
+    file, not a dataset or result folder, creatable."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DatasetError(path, f"{option} must be a folder; it is a file")
+    if (path / "arm.yaml").is_file():
+        raise DatasetError(path, f"{option} is a dataset or result folder; give another")
+    _check_parents(path, option)
 
 
 def check_output_file(path: str | Path, option: str = "--out") -> None:
@@ -668,8 +684,7 @@ def limits_text(arm: Arm, j: int, value_si: float, units: Units) -> str:
 
 def _check_limits(q: np.ndarray, arm: Arm, file) -> None:
     """Joint readings (file units, columns in arm order) within the limits arm.yaml states."""
-    scale = np.array([arm.units.length_scale if j.is_prismatic else arm.units.angle_scale
-                      for j in arm.joints])
+    scale = joint_scales(arm)
     hit = beyond_limits(q * scale, arm)
     if hit is not None:
         i, j = hit
@@ -685,8 +700,7 @@ POSE_SPREAD = 0.1
 def _check_pose_rows(pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:
     """The rows of one pose (several markers) are one configuration: their joint readings
     (file units) agree to :data:`POSE_SPREAD`."""
-    scale = np.array([arm.units.length_scale if j.is_prismatic else arm.units.angle_scale
-                      for j in arm.joints])
+    scale = joint_scales(arm)
     codes, _ = pd.factorize(pose)
     _, first = np.unique(codes, return_index=True)
     far = np.abs(q - q[first[codes]]) * scale > POSE_SPREAD

@@ -38,7 +38,7 @@ from probcal.analysis.observability import (INDICES, PoseJacobians, index_from_e
                                             marker_transform, observability_indices, pose_jacobians)
 from probcal.dataset import QUAT, Dataset, Sensors, write_csv_atomic
 from probcal.errors import DatasetError, ProbcalError
-from probcal.model.arm import Arm
+from probcal.model.arm import Arm, joint_scales
 from probcal.sensors import GaussianJoints, GaussianTracker
 from probcal.simulate.configurations import random_configurations
 from probcal.simulate.tracking import marker_table
@@ -238,17 +238,12 @@ def design_poses(arm: Arm, K: int, candidates, *, index: str = "O1", method: str
 
 
 # --- configurations files ----------------------------------------------------------------
-def _joint_scales(arm: Arm) -> np.ndarray:
-    u = arm.units
-    return np.array([u.length_scale if j.is_prismatic else u.angle_scale for j in arm.joints])
-
-
 def configurations_table(arm: Arm, q) -> pd.DataFrame:
     """``pose`` and the joint columns, in the arm's units (``arm.units``)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     cols = {"pose": np.arange(len(q))}
     cols.update({name: q[:, j] / s for j, (name, s) in
-                 enumerate(zip(arm.joint_names, _joint_scales(arm)))})
+                 enumerate(zip(arm.joint_names, joint_scales(arm)))})
     return pd.DataFrame(cols)
 
 
@@ -274,7 +269,7 @@ def read_configurations(path, arm: Arm) -> np.ndarray:
     if len(bad):
         r, c = bad[0]
         raise DatasetError(path, f"row {r + 2}, column {arm.joint_names[c]}: not a number")
-    return q * _joint_scales(arm)
+    return q * joint_scales(arm)
 
 
 # --- measuring chosen configurations with a simulated truth ------------------------------

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from probcal.errors import DatasetError, ProbcalError
-from probcal.model.arm import Arm
+from probcal.model.arm import Arm, joint_scales
 from probcal.units import LENGTH_TO_SI, ANGLE_TO_SI, UnitError, Units
 
 _GROUP = re.compile(r"^([xyz])(\d+)$")
@@ -176,7 +176,7 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
             raise DatasetError(path, f"line {row + 2}, column {col!r}: not finite")
         return values
 
-    scale = [units.length_scale if j.is_prismatic else units.angle_scale for j in arm.joints]
+    scale = joint_scales(arm, units)
     q = np.column_stack([numeric(c) * s for c, s in zip(joint_cols, scale)])
     if pose_column:
         ids = numeric(pose_column)

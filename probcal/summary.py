@@ -7,6 +7,12 @@ from probcal.solve import Result
 from probcal.units import Units
 
 
+def tested_noise(fit: dict) -> str:
+    """What the fit's chi-square tests: the stated noise, or it scaled when fusing rescaled
+    a method's noise (fit.yaml ``noise_scale``, probcal.reweight)."""
+    return "the scaled noise" if fit.get("noise_scale") else "the stated noise"
+
+
 def _fmt_len(v_m: float, units: Units) -> str:
     return f"{v_m / units.length_scale:.4g} {units.length}"
 
@@ -42,7 +48,7 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     if fit.get("noise_scale"):
         scaled = ", ".join(f"{m} x{k:.3g}" for m, k in fit["noise_scale"].items())
         lines.append(f"  stated noise scaled where the residuals were inconsistent with it: {scaled}")
-    noise = "the scaled noise" if fit.get("noise_scale") else "the stated noise"
+    noise = tested_noise(fit)
     if not fit["dof"] > 0:
         verdict = ("not testable: no degrees of freedom left (as many parameters as "
                    "measurements; add poses)")

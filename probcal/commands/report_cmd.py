@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 
 def register(sub):
@@ -24,22 +23,12 @@ def register(sub):
 
 
 def run(args) -> int:
-    from probcal.dataset import check_output_file
-    from probcal.errors import DatasetError
+    from probcal.dataset import check_figure_folder, check_output_file
     from probcal.report import write_report
 
     check_output_file(args.out)
     if args.png:
-        png = Path(args.png)
-        if png.exists() and not png.is_dir():
-            raise DatasetError(png, "--png must be a folder; it is a file")
-        if (png / "arm.yaml").is_file():
-            raise DatasetError(png, "--png is a dataset or result folder; give another")
-        for parent in png.parents:
-            if parent.exists():
-                if not parent.is_dir():
-                    raise DatasetError(png, f"--png cannot be created: {parent} is a file")
-                break
+        check_figure_folder(args.png)
     t0 = time.perf_counter()
 
     def progress(message: str) -> None:

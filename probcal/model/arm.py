@@ -245,6 +245,13 @@ class Arm:
         return replace(self, units=units)
 
 
+def joint_scales(arm: Arm, units: Units | None = None) -> np.ndarray:
+    """(n,) SI per unit of each joint reading in ``units`` (default the arm's): the length
+    unit for prismatic joints, the angle unit for revolute ones."""
+    u = units or arm.units
+    return np.array([u.length_scale if j.is_prismatic else u.angle_scale for j in arm.joints])
+
+
 def joints_differ(arm: Arm, other: Arm) -> str | None:
     """How ``other``'s joints differ from ``arm``'s (names, order, types), or None."""
     if [j.name for j in other.joints] != [j.name for j in arm.joints]:

@@ -15,6 +15,7 @@ from datetime import datetime, timezone
 import numpy as np
 
 from probcal.report.figures import figure_by_name
+from probcal.summary import tested_noise
 
 CSS = """
 :root { --ink: #1d2430; --muted: #5d6778; --line: #dde2ea; --accent: #1f6fb4;
@@ -104,11 +105,6 @@ def _verdict(p, noise: str = "the stated noise") -> tuple[str, str]:
     return f"residuals too small for {noise} (noise overestimated)", "bad"
 
 
-def _noise(fit) -> str:
-    """What the fit's chi-square tests: the stated noise, or it scaled (fit.yaml noise_scale)."""
-    return "the scaled noise" if fit.get("noise_scale") else "the stated noise"
-
-
 def _noise_scale_text(fit) -> str:
     scale = fit.get("noise_scale")
     if not isinstance(scale, dict) or not scale:
@@ -156,7 +152,7 @@ def _cards(data) -> str:
     fit = data.fit
     cards = []
     if "chi2" in fit and "dof" in fit:
-        text, cls = _verdict(fit.get("p_value"), _noise(fit))
+        text, cls = _verdict(fit.get("p_value"), tested_noise(fit))
         cards.append(("χ² test", f"{_num(fit['chi2'], '.1f')} / {fit['dof']} dof",
                       f'p = {_num(fit.get("p_value"), ".3g")}: <span class="{cls}">{_e(text)}</span>'))
     b = (fit.get("position_rms_before") or {}).get("open-loop")
@@ -197,7 +193,7 @@ def _fit_section(data, figures) -> str:
         out.append("<p>The result folder has no fit.yaml: no test available.</p></section>"
                    if not fit else "<p>fit.yaml gives no χ²: no test available.</p></section>")
         return "".join(out)
-    text, cls = _verdict(fit.get("p_value"), _noise(fit))
+    text, cls = _verdict(fit.get("p_value"), tested_noise(fit))
     out.append(_noise_scale_text(fit))
     out.append(f"<p>χ² = {_num(fit['chi2'], '.2f')} on {fit.get('dof')} degrees of freedom, "
                f"p = {_num(fit.get('p_value'), '.3g')}: <b class=\"{cls}\">{_e(text)}</b>. "
