@@ -132,7 +132,8 @@ def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
         if scales_settled(total, new) or done == rounds:
             break
         total = new
-        result = solve(scale_noise(meas, total), init, hold=hold, **kwargs)
+        result = solve(scale_noise(meas, total), init, hold=hold, start_values=result.values,
+                       **kwargs)
     if total:
         result.fit["noise_scale"] = {m: float(k) for m, k in sorted(total.items())}
         result.fit["reweight_rounds"] = int(done)

@@ -47,6 +47,8 @@ class Result:
     # every estimated parameter's covariance, those that absorb a held one included
     # (``covariance`` leaves them out); for propagating the uncertainty to predictions
     covariance_all: pd.DataFrame | None = None
+    # the optimizer's solution, every variable (to start a solve of the same graph from)
+    values: gtsam.Values | None = None
 
 
 def identify(meas: Measurements, init: InitialValues, *, tol: float = 1e-7, robust=None,
@@ -134,10 +136,14 @@ def pose_param_jacobian(T: np.ndarray) -> np.ndarray:
 
 def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robust=None,
           robust_k=None, dh_prior_sigma=None, max_iterations: int = 100, tol: float = 1e-7,
-          file: str | None = None, hold=None) -> Result:
+          file: str | None = None, hold=None, start_values: gtsam.Values | None = None
+          ) -> Result:
     """Calibrate: identifiability, LM, marginals. ``nominal_frames`` (trackers, markers,
     sensor2base) only supplies the 'nominal' column of nuisance parameters. ``hold``:
-    optional (4n,) bool mask of DH parameters kept at their initial values (see identify)."""
+    optional (4n,) bool mask of DH parameters kept at their initial values (see identify).
+    ``start_values``: a previous solution of the same graph (``Result.values``, e.g. with
+    other noise) to start LM from; identifiability and the 'before' statistics are still
+    those at ``init``. Ignored unless it holds every variable of this graph."""
     t0 = time.perf_counter()
     arm = init.arm
     ident = identify(meas, init, tol=tol, robust=robust, robust_k=robust_k,
@@ -152,7 +158,9 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     params.setAbsoluteErrorTol(1e-12)
     start = problem.values
     iterations = 0
-    if meas.sweeps:
+    if start_values is not None and set(start_values.keys()) == set(start.keys()):
+        start = start_values                          # the same graph's solution: no continuation
+    elif meas.sweeps:
         # Continuation: the axis ties are near-constraints, and from initial values that
         # miss them by millimetres LM can stall on the first step. Solve with ties as
         # loose as the points first, then tighten them from there.
@@ -301,7 +309,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
                   marker_is_pose=marker_is_pose, sensor2base=sensor2base,
                   parameters=parameters, covariance=covariance, residuals=residuals, fit=fit,
                   identifiability=ident, methods=meas.methods, torque_offset=torque_offset,
-                  prior_dominated=prior_dominated, covariance_all=covariance_all)
+                  prior_dominated=prior_dominated, covariance_all=covariance_all,
+                  values=values)
 
 
 def position_rms(meas: Measurements, arm: Arm, trackers: dict, markers: dict) -> dict:

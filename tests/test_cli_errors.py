@@ -175,3 +175,13 @@ def test_prior_with_a_rung_that_ignores_it(folders, capsys):
     assert run(["calibrate", str(folders / "D"), "--out", str(folders / "Rp"), "--model",
                 "offsets", "--prior", "1,0.5"]) == 2
     one_line_error(capsys, "--prior has no effect with --model offsets")
+
+
+@pytest.mark.parametrize("extra", [[], ["--model", "flange"],
+                                   ["--model", "auto", "--validation", "VAL"]])
+def test_folds_without_cross_validation_is_refused(folders, capsys, extra):
+    extra = [str(folders / "D") if e == "VAL" else e for e in extra]
+    assert run(["calibrate", str(folders / "D"), "--out", str(folders / "Rf"), "--folds", "3"]
+               + extra) == 2
+    one_line_error(capsys, "--folds has no effect here")
+    assert not (folders / "Rf").exists()

@@ -75,3 +75,28 @@ def test_understated_joint_noise_settles_the_open_loop_factor(tmp_path):
     res = calibrate(load(tmp_path / "D"))
     assert 3.0 < res.fit["noise_scale"]["open-loop"] < 5.0, res.fit["noise_scale"]
     assert res.fit["reweight_rounds"] < 8 and 0.001 < res.fit["p_value"] < 0.999
+
+
+def test_a_round_started_from_the_last_solution_reaches_the_cold_solution(understated):
+    """The rounds start LM from the previous round's solution (probcal.solve start_values):
+    the same estimate and covariance as a solve of the scaled graph from the initial
+    values, in fewer iterations."""
+    from probcal.problem import initial_values, measurements
+    from probcal.reweight import scale_noise
+    from probcal.solve import solve
+
+    ds = load(understated / "D")
+    meas = measurements(ds, None)
+    init = initial_values(ds, meas)
+    first = solve(meas, init)
+    scaled = scale_noise(meas, {"cpa": 5.0})
+    cold = solve(scaled, init)
+    warm = solve(scaled, init, start_values=first.values)
+    a, b = cold.parameters, warm.parameters
+    assert (a["name"] == b["name"]).all()
+    est = a["identifiable"].to_numpy(bool)
+    diff = (a["estimate"] - b["estimate"]).abs()[est] / a["std"][est]
+    assert diff.max() < 1e-3, diff.max()
+    assert ((b["std"] / a["std"])[est] - 1).abs().max() < 1e-4
+    assert warm.fit["iterations"] < cold.fit["iterations"]
+    assert warm.fit["chi2_measurements_before"] == cold.fit["chi2_measurements_before"]

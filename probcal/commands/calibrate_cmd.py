@@ -43,8 +43,10 @@ def register(sub):
                    help="dataset of the same arm, trackers and markers to choose the model "
                         "on (default: cross-validation over the training poses); with a "
                         "fixed --model its prediction error is reported")
-    p.add_argument("--folds", type=int, default=5,
-                   help="folds of the cross-validation over poses (default 5)")
+    p.add_argument("--folds", type=int,
+                   help="folds of the cross-validation over poses (default 5; used by --model "
+                        "auto|prior and --joint-sigma auto without --validation, and by "
+                        "--predictive-cv)")
     p.add_argument("--predictive-cv", action="store_true",
                    help="also measure by K-fold cross-validation over the poses (--folds) how "
                         "much the scaled covariance underestimates the errors at poses not "
@@ -85,6 +87,18 @@ def _tolerance(text, units):
     return length, angle
 
 
+def _folds(args) -> int:
+    """The number of folds, refusing ``--folds`` where nothing is cross-validated."""
+    if args.folds is None:
+        return 5
+    selecting = args.model in ("auto", "prior") or args.joint_sigma == "auto"
+    if not args.predictive_cv and (args.validation is not None or not selecting):
+        raise ProbcalError(None, "--folds has no effect here: it is the cross-validation of "
+                                 "--model auto|prior or --joint-sigma auto without "
+                                 "--validation, or of --predictive-cv")
+    return args.folds
+
+
 def run(args) -> int:
     from probcal import selection
 
@@ -94,6 +108,7 @@ def run(args) -> int:
     if args.prior is not None and args.model in ("frames", "offsets", "flange"):
         raise ProbcalError(None, f"--prior has no effect with --model {args.model} (it is a "
                                  f"prior for --model full, the tolerance of prior and auto)")
+    args.folds = _folds(args)
     dataset = load(args.dataset)
     methods = None
     if args.methods is not None:
