@@ -23,6 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from probcal.analysis.ranges import joint_ranges
+from probcal.classic.jmm import wrench_directions
 from probcal.dataset import Dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
@@ -81,7 +82,7 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     if robust_k is not None and not (np.isfinite(robust_k) and robust_k > 0):
         raise CalibrationError(None, f"robust_k must be a finite number above 0, got {robust_k}")
     meas = measurements(dataset, methods)
-    meas.wrench_span = wrench_span
+    meas.wrench_span, span_note = _wrench_span(meas, wrench_span)
     if start is not None and meas.methods == ["open-loop"]:
         init = _warm(InitialValues(arm=dataset.arm, trackers={}, markers={}), start,
                      dataset.arm, hold)
@@ -105,8 +106,25 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     if reweight and len(meas.methods) > 1:
         result = _reweighted(meas, init, result, hold, kwargs)
     result.fit["joint_ranges"] = joint_ranges(dataset, meas.methods)
+    if span_note:
+        result.fit["wrench_span"] = span_note
     result.fit["seconds"]["total"] = time.perf_counter() - t0
     return result
+
+
+def _wrench_span(meas, wanted: bool) -> tuple[bool, str | None]:
+    """JMM with n < 6: the seed's model that the trial wrenches span only the range of
+    J_F holds unless they span more than n directions above their noise; then it is not
+    assumed (as ``--no-wrench-span``), and the returned note says why."""
+    if not wanted or meas.wrench is None or meas.arm.n >= 6:
+        return wanted, None
+    batch = meas.wrench[0]
+    spanned = wrench_directions(batch.wrench.T, batch.wrench_sigma)
+    if spanned <= meas.arm.n:
+        return True, None
+    return False, (f"not assumed: the trial wrenches span {spanned} directions above their "
+                   f"noise, more than the {meas.arm.n} a {meas.arm.n}-joint arm exerts, so "
+                   f"each trial's wrench is only tied to its measurement")
 
 
 def _initial_values(dataset: Dataset, meas) -> InitialValues:

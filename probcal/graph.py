@@ -255,7 +255,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
             # and w0 are variables, the measured wrenches are residuals of the factor.
             # The range part of w0 trades with the mean of the lam_i (n gauge directions):
             # a prior far looser than the data holds it.
-            sig6 = np.r_[np.full(3, batch.force_sigma), np.full(3, batch.moment_sigma)]
+            sig6 = batch.wrench_sigma
             JF0 = kin.geometric_jacobian(init.arm, q0[None, :], init.sensor2base)[0]
             w0 = batch.wrench.mean(axis=0)
             lam0 = np.linalg.lstsq(JF0, (batch.wrench - w0).T, rcond=None)[0].T   # (K, n)
@@ -283,7 +283,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
             # the measured one, so only the torque noise whitens the static-wrench factors.
             # Trials go in chunks, each with its own wrench variable, so that elimination
             # stays sparse (one dense variable of 6 K would cost O(K^3)).
-            sig6 = np.r_[np.full(3, batch.force_sigma), np.full(3, batch.moment_sigma)]
+            sig6 = batch.wrench_sigma
             base = replace(batch, robust=robust, robust_k=kval(arm.n),
                            whitener=np.eye(arm.n) / batch.torque_sigma)
             for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from probcal.classic.cpa import fit_sweep
-from probcal.classic.jmm import jacobian_from_wrenches, jacobian_to_axes
+from probcal.classic.jmm import jacobian_from_wrenches, jacobian_to_axes, wrench_directions
 from probcal.classic.registration import (initial_open_loop_frames, marker_offset_given_tracker,
                                           marker_rotation_given_tracker)
 from probcal.dataset import QUAT, WRENCH, Dataset
@@ -164,7 +164,11 @@ def initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
     sensor2base = torque_offset = None
     if meas.wrench is not None:
         batch, q0 = meas.wrench
-        fit = jacobian_from_wrenches(batch.tau.T, batch.wrench.T, file=_wrenches_file(dataset))
+        # n < 6: on every direction the wrenches span above their noise (the seed's n, or
+        # more when they have parts that reach no joint)
+        spanned = wrench_directions(batch.wrench.T, batch.wrench_sigma)
+        fit = jacobian_from_wrenches(batch.tau.T, batch.wrench.T, rank=spanned,
+                                     file=_wrenches_file(dataset))
         axes = jacobian_to_axes(fit.J, [jt.type for jt in arm.joints])
         dirs0, pts0 = kin.joint_axes(arm, q0)
         base2sensor = register_lines(dirs0, pts0, axes.directions, axes.points,

@@ -45,6 +45,8 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
                  f" (not identifiable from this data), {len(p) - len(dh)} frame parameters")
     if held:
         lines.append(f"  held: {', '.join(held)}")
+    if fit.get("wrench_span"):
+        lines.append(f"  JMM wrench span {fit['wrench_span']}")
     if fit.get("noise_scale"):
         scaled = ", ".join(f"{m} x{k:.3g}" for m, k in fit["noise_scale"].items())
         lines.append(f"  stated noise scaled where the residuals were inconsistent with it: {scaled}")

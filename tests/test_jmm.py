@@ -4,7 +4,7 @@ import pandas as pd
 import pytest
 
 from probcal.classic.jmm import (jacobian_from_velocities, jacobian_from_wrenches,
-                                 jacobian_to_axes, jmm_calibrate)
+                                 jacobian_to_axes, jmm_calibrate, wrench_directions)
 from probcal.dataset import Dataset, Frames, default_sensors
 from probcal.errors import CalibrationError
 from probcal.model import kinematics as kin
@@ -107,6 +107,28 @@ def test_five_dof_equals_the_paper_equation_12():
     assert np.allclose(fit.J, eq12, atol=1e-12, rtol=1e-10)
     assert np.allclose(fit.J, J, atol=1e-9, rtol=0)
     assert fit.excess_rank < 1e-12
+
+
+def test_five_dof_wrenches_beyond_the_range_are_solved_on_every_direction():
+    """n < 6 with wrenches that also vary in null(J^T) (not the seed's model): with the
+    wrench noise given, the directions above it are solved on (here all 6, plain least
+    squares) and J is recovered; eq. 12's rank-n truncation would not recover it."""
+    rng, arm, q, F2base, J = setup("5dof", 4)
+    W, T, c = trials(J, 30, rng)
+    N = np.linalg.svd(J.T)[2][-1]                                  # null(J^T), unit
+    W = W + N[:, None] * rng.normal(scale=30.0, size=(1, W.shape[1]))
+    sig = np.array([0.1] * 3 + [0.005] * 3)
+    Wn = W + rng.normal(size=W.shape) * sig[:, None]
+    Tn = T + rng.normal(scale=0.05, size=T.shape)
+    fit = jacobian_from_wrenches(Tn, Wn, wrench_sigma=sig)
+    assert fit.rank == 6 and wrench_directions(Wn, sig) == 6
+    assert np.max(np.abs(fit.J - J)) < 0.02, np.max(np.abs(fit.J - J))
+    seed = jacobian_from_wrenches(Tn, Wn)
+    assert seed.rank == 5 and np.max(np.abs(seed.J - J)) > 0.1
+    # the seed's own data (wrenches in range(J) plus a preload) keep the seed's rank
+    Wr, Tr, _ = trials(J, 30, rng)
+    Wr = Wr + rng.normal(size=Wr.shape) * sig[:, None]
+    assert jacobian_from_wrenches(Tr, Wr, wrench_sigma=sig).rank == 5
 
 
 def test_seven_dof_dependent_joint_torque():

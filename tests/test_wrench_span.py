@@ -136,3 +136,38 @@ def test_cli_can_turn_the_wrench_model_off(tmp_path):
             for r in ("a", "b")]
     K = len(ds.wrenches)
     assert rows == [K * 11, K * 5]
+
+
+def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range():
+    """FORMAT.md's JMM rows only say tau = J_F^T w + c: a wrench may carry a part in
+    null(J_F^T) (a preload varying between trials, a compliant clamp). Such data are not
+    the seed's 5-DOF model: the closed form then solves J on every wrench direction above
+    the noise and the graph does not assume the span (fit.yaml wrench_span says so); the
+    estimate stays consistent and on the truth. The seed's own data keep the seed's model."""
+    from dataclasses import replace
+
+    from probcal.calibration import calibrate
+    from probcal.simulate import simulate
+    from scipy.linalg import null_space
+    ds = simulate(builtin_arm("sarcos5"), ["jmm"], "ideal", 4, jmm_repeats=10)
+    names = [j.name for j in ds.arm.joints]
+    q0 = ds.wrenches[names].to_numpy(float)[0]
+    JF = kin.geometric_jacobian(ds.truth_arm, q0[None], ds.truth_frames.ft_sensor)[0]
+    N = null_space(JF.T)                                                # (6, 1)
+    rng = np.random.default_rng(11)
+    cols = ["fx", "fy", "fz", "mx", "my", "mz"]
+    wrenches = ds.wrenches.copy()
+    wrenches[cols] += (N @ rng.normal(0.0, 20.0, (N.shape[1], len(wrenches)))).T
+    beyond = replace(ds, wrenches=wrenches)
+    np.testing.assert_allclose(wrenches[cols].to_numpy() @ JF,
+                               ds.wrenches[cols].to_numpy() @ JF, atol=1e-9)  # same torques
+    seed_model = calibrate(ds)
+    assert "wrench_span" not in seed_model.fit
+    res = calibrate(beyond)
+    assert "span 6 directions above their noise" in res.fit["wrench_span"]
+    assert 0.001 < res.fit["p_value"] < 0.999, res.fit["p_value"]
+    p = res.parameters.set_index("name")
+    truth = dict(zip(ds.arm.param_names, ds.truth_arm.params))
+    dh = [n for n in truth if n in p.index and p.loc[n, "identifiable"]]
+    z = np.array([(p.loc[n, "estimate"] - truth[n]) / p.loc[n, "std"] for n in dh])
+    assert len(dh) > 10 and np.abs(z).max() < 4.5, z

@@ -25,7 +25,11 @@ Then (r = min(n, 6) independent differences needed):
   (m = n) is the minimum-norm solution of ``dW^T J = dT^T`` (J's columns in the span of
   the wrenches): exact when the wrenches lie in the span of J's columns, otherwise J's
   part outside the wrenches' span is set to zero. For m > n the same with dW replaced by
-  its best rank-n approximation (truncated SVD).
+  its best rank-n approximation (truncated SVD). When the wrench noise is given and the
+  differences carry more than n directions above it (wrenches with parts in null(J^T):
+  a preload that varies between trials, a compliant clamp), those directions are data,
+  not noise: J is then solved on every direction above the noise floor (all 6: plain
+  least squares), as for n >= 6.
 
 A revolute column ``[v; omega]`` is the axis direction ``omega/|omega|`` through the point
 ``omega x v / |omega|^2`` (the axis point nearest F's origin; v = p x omega for an axis
@@ -63,6 +67,7 @@ class JacobianFit:
     wrench_cond: float             # s_1 / s_r of dW (r = min(n, 6))
     jacobian_cond: float           # s_1 / s_r of J
     excess_rank: float             # n < 6: s_{n+1} / s_1 of dW (0 if the wrenches are rank n)
+    rank: int = 0                  # directions of dW solved on (n < 6: n, or more above noise)
 
     @property
     def rms(self) -> np.ndarray:
@@ -115,19 +120,40 @@ def difference_trials(T, W, method: str = "lsq", *, pairs=None, bias_trial: int 
                            f"(use one of: {', '.join(GRAVITY_METHODS)})")
 
 
+def noise_floor(m: int) -> float:
+    """Largest singular value expected of an (6, m) matrix of unit noise."""
+    return float(np.sqrt(m) + np.sqrt(6.0))
+
+
+def wrench_directions(W, wrench_sigma, method: str = "lsq") -> int:
+    """How many directions the trials' wrench differences (``W`` (6, k), SI) span above
+    their noise (``wrench_sigma`` (6,)): whitened singular values above the noise floor.
+    For n < 6 the seed's model says n (the arm exerts an n-dimensional family); more means
+    the wrenches have parts that reach no joint."""
+    W = np.asarray(W, dtype=float)
+    _, dW = difference_trials(np.zeros((1, W.shape[1])), W, method)
+    sig = np.asarray(wrench_sigma, dtype=float).reshape(6)
+    noise = 1.0 if method == "lsq" else np.sqrt(2.0)
+    sw = np.linalg.svd(dW / (sig[:, None] * noise), compute_uv=False)
+    return int(np.sum(sw >= noise_floor(dW.shape[1])))
+
+
 def _cond(s, r):
     return float(s[0] / s[r - 1]) if s[r - 1] > 0 else float("inf")
 
 
 def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial: int = 0,
                            max_cond: float = DEFAULT_MAX_COND, wrench_sigma=None,
+                           rank: int | None = None,
                            file: str | Path | None = None) -> JacobianFit:
     """The Jacobian from joint torques ``T`` (n, k) and wrenches ``W`` (6, k), SI.
 
     ``wrench_sigma`` (6,) (N, N m): per-component noise of W. When given, the smallest
     needed singular value of the whitened differences must rise above the noise floor
     (about sqrt(m) + sqrt(6) for unit noise), else the data cannot fix J in that
-    direction. Raises CalibrationError naming ``file`` for too few or dependent trials and
+    direction; and for n < 6, J is solved on every direction above it (module docstring).
+    ``rank``: the number of directions of the differences to solve on instead (n < 6; at
+    least n, at most 6). Raises CalibrationError naming ``file`` for too few or dependent trials and
     for a singular configuration (condition number of dW or J above ``max_cond``).
     """
     T = np.atleast_2d(np.asarray(T, dtype=float))
@@ -154,20 +180,32 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
         sig = np.asarray(wrench_sigma, dtype=float).reshape(6)
         noise = 1.0 if method == "lsq" else np.sqrt(2.0)
         sw = np.linalg.svd(dW / (sig[:, None] * noise), compute_uv=False)
-        floor = np.sqrt(m) + np.sqrt(6.0)
+        floor = noise_floor(m)
         if sw[r - 1] < floor:
             raise CalibrationError(
                 file, f"the wrenches leave a direction at the noise level (whitened singular "
                       f"value {sw[r - 1]:.3g} < noise floor {floor:.3g}; condition number "
                       f"{cond:.3g}): the configuration is singular or the applied torques too "
                       f"small")
-    # J^T = dT dW_r^+ with dW_r the rank-r truncation: eq. 8 / least squares for n >= 6,
-    # eq. 12 for n < 6.
-    pinv_r = (Vt[:r].T / s[:r]) @ U[:, :r].T          # (m, 6)
-    Jt = dT @ pinv_r                                  # (n, 6)
+    n_r = r
+    if rank is None:
+        rank = r if wrench_sigma is None else max(r, min(int(np.sum(sw >= floor)), 6))
+    rank = min(max(int(rank), r), 6, rank_needed)
+    if rank > n_r:
+        # least squares on the whitened directions above the noise:
+        # dT = (J^T D) (D^-1 dW), D = diag(wrench_sigma)
+        sig = np.ones(6) if wrench_sigma is None else \
+            np.asarray(wrench_sigma, dtype=float).reshape(6)
+        Uw, s_w, Vtw = np.linalg.svd(dW / sig[:, None], full_matrices=False)
+        Jt = dT @ (Vtw[:rank].T / s_w[:rank]) @ Uw[:, :rank].T / sig[None, :]
+    else:
+        # J^T = dT dW_r^+ with dW_r the rank-r truncation: eq. 8 / least squares for
+        # n >= 6, eq. 12 for n < 6
+        Jt = dT @ ((Vt[:r].T / s[:r]) @ U[:, :r].T)  # (n, 6)
+        rank = r
     J = Jt.T
     sJ = np.linalg.svd(J, compute_uv=False)
-    jcond = _cond(sJ, r)
+    jcond = _cond(sJ, n_r)
     if not jcond <= max_cond:
         raise CalibrationError(file, f"the measured Jacobian is singular (condition number "
                                f"{jcond:.3g} > {max_cond:.3g}): a singular configuration")
@@ -176,10 +214,10 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
     else:
         c = (T - Jt @ W).mean(axis=1)
     res = T - Jt @ W - c[:, None]
-    excess = float(s[r] / s[0]) if r < len(s) else 0.0
+    excess = float(s[n_r] / s[0]) if n_r < len(s) else 0.0
     return JacobianFit(J=J, c=c, residuals=res, method=method, n_differences=rank_needed,
                        wrench_singular_values=s, wrench_cond=cond, jacobian_cond=jcond,
-                       excess_rank=excess)
+                       excess_rank=excess, rank=rank)
 
 
 def jacobian_from_velocities(qdot, twists, *, max_cond: float = DEFAULT_MAX_COND,

@@ -60,7 +60,8 @@ def register(sub):
     p.add_argument("--no-wrench-span", action="store_true",
                    help="JMM with fewer than 6 joints: do not assume that the trial wrenches "
                         "span the range of the Jacobian (the seed's pseudoinverse model); for "
-                        "a clamp whose compliance adds internal wrenches")
+                        "a clamp whose compliance adds internal wrenches (off by itself when "
+                        "the wrenches span more directions than the arm has joints)")
     p.add_argument("--no-reweight", action="store_true",
                    help="when fusing, keep every method's stated noise even if its residuals "
                         "are inconsistent with it (default: scale such a method's noise)")

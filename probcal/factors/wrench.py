@@ -42,11 +42,16 @@ class WrenchBatch:
     def dim(self) -> int:
         return self.tau.size
 
+    @property
+    def wrench_sigma(self) -> np.ndarray:
+        """(6,) noise of the measured wrench components [f; m]."""
+        return np.r_[np.full(3, self.force_sigma), np.full(3, self.moment_sigma)]
+
 
 def wrench_whitener(arm, batch: WrenchBatch, q0, sensor2base) -> np.ndarray:
     """W (n, n) with W S W^T = I for ``S = sigma_tau^2 I + J_F^T S_w J_F`` at these values."""
     JF = kin.geometric_jacobian(arm, np.asarray(q0, dtype=float)[None, :], sensor2base)[0]
-    Sw = np.r_[np.full(3, batch.force_sigma ** 2), np.full(3, batch.moment_sigma ** 2)]
+    Sw = batch.wrench_sigma ** 2
     S = batch.torque_sigma ** 2 * np.eye(arm.n) + JF.T @ (Sw[:, None] * JF)
     return np.linalg.inv(np.linalg.cholesky(S))
 
@@ -135,7 +140,7 @@ def span_batches(arm, batch: WrenchBatch, q0, sensor2base) -> list[WrenchBatch]:
     U, s, _ = np.linalg.svd(Wc, full_matrices=True)
     if s[n - 1] <= 0 or s[n - 1] < 1e6 * np.finfo(float).eps * s[0]:
         return []
-    Sw = np.r_[np.full(3, batch.force_sigma ** 2), np.full(3, batch.moment_sigma ** 2)]
+    Sw = batch.wrench_sigma ** 2
     JF = kin.geometric_jacobian(arm, np.asarray(q0, dtype=float)[None, :], sensor2base)[0]
     Y = U[:, n:].T                                                   # (6 - n, 6)
     Uk = U[:, :n]
@@ -208,7 +213,7 @@ def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobia
     J = kin.twists_in_frame(om, v0, sensor2base).T                    # (6, n) = J_F
     JL = lam @ J.T                                                    # (K, 6): J_F lam_i
     w = w0[None, :] + JL                                              # (K, 6) true wrenches
-    sw = np.r_[np.full(3, batch.force_sigma), np.full(3, batch.moment_sigma)]
+    sw = batch.wrench_sigma
     r_t = (batch.tau - c[None, :] - w @ J) / batch.torque_sigma       # (K, n)
     r_w = (batch.wrench - w) / sw                                     # (K, 6)
     r = np.concatenate([r_t, r_w], axis=1)                            # (K, n + 6)
