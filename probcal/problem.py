@@ -7,6 +7,9 @@ Initial values need no user guesses (frames.yaml is optional):
   seen only by CPA is registered by matching the fitted axes to the nominal arm's axes;
 - JMM: the Jacobian from the closed form (torques against wrenches), its screw axes
   registered to the nominal arm's axes give the sensor frame; ``c`` from the same fit.
+Where frames.yaml does give a guess (FORMAT.md: nominal guesses), it is a candidate too (open loop: the guessed tracker
+and marker, and the registration started from the guessed marker; JMM: the guessed
+sensor frame), and the candidate that fits that method's own data best is the start.
 """
 from __future__ import annotations
 
@@ -124,13 +127,13 @@ def register_lines(dirs_a, points_a, dirs_b, points_b, prismatic=None) -> np.nda
 def initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
     arm = meas.arm
     trackers, markers = {}, {}
+    guess = dataset.frames
     for tracker, marker, batch, _ in meas.pose_batches:
         T_0n = kin.forward(arm, batch.q)
         if tracker in trackers:
             p = marker_offset_given_tracker(T_0n, trackers[tracker], batch.xyz)
         else:
-            base2tracker, p = initial_open_loop_frames(arm, batch.q, batch.xyz)
-            trackers[tracker] = base2tracker
+            trackers[tracker], p = _open_loop_start(arm, batch, T_0n, guess, tracker, marker)
         M = np.eye(4)
         M[:3, 3] = p
         if batch.has_orientation:
@@ -175,8 +178,50 @@ def initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
                                      [jt.is_prismatic for jt in arm.joints])
         sensor2base = invert_transform(base2sensor)
         torque_offset = fit.c
+        if guess.ft_sensor is not None:
+            c_guess, cost_guess = _torque_fit(arm, batch, q0, guess.ft_sensor)
+            if cost_guess < _torque_fit(arm, batch, q0, sensor2base)[1]:
+                sensor2base, torque_offset = np.array(guess.ft_sensor, dtype=float), c_guess
     return InitialValues(arm=arm, trackers=trackers, markers=markers, circles=circles,
                          sensor2base=sensor2base, torque_offset=torque_offset)
+
+
+def _open_loop_start(arm, batch, T_0n, guess, tracker, marker):
+    """(base2tracker, marker offset) for one tracker's first marker: the registration
+    from a zero offset, from frames.yaml's marker, and frames.yaml's tracker (with its
+    marker, or the offset that fits it); the one with the smallest position error."""
+    if len(batch.xyz) < 3:                 # no guess makes up for that: say so
+        return initial_open_loop_frames(arm, batch.q, batch.xyz)
+    marker_guess = guess.markers[marker][:3, 3] if marker in guess.markers else None
+    candidates, failure = [], None
+    for start in ([None] if marker_guess is None else [None, marker_guess]):
+        try:      # from a zero offset the flange alone may not move enough to register
+            candidates.append(initial_open_loop_frames(arm, batch.q, batch.xyz,
+                                                       marker_guess=start))
+        except CalibrationError as e:
+            failure = failure or e
+    if tracker in guess.trackers:
+        Tg = guess.trackers[tracker]
+        candidates.append((Tg, marker_guess if marker_guess is not None else
+                           marker_offset_given_tracker(T_0n, Tg, batch.xyz)))
+    if not candidates:
+        raise failure
+
+    def error(candidate):
+        T, p = candidate
+        pred = np.einsum("ij,nj->ni", T[:3, :3], T_0n[:, :3, :3] @ p + T_0n[:, :3, 3]) + T[:3, 3]
+        return float(np.sum((pred - batch.xyz) ** 2))
+
+    return min(candidates, key=error)
+
+
+def _torque_fit(arm, batch, q0, sensor2base):
+    """Constant torques c (n,) and the squared torque residual of ``tau = J_F^T w + c``
+    with the sensor frame at ``sensor2base`` (c by least squares)."""
+    JF = kin.geometric_jacobian(arm, np.asarray(q0, dtype=float)[None, :], sensor2base)[0]
+    r = batch.tau - batch.wrench @ JF
+    c = r.mean(axis=0)
+    return c, float(np.sum((r - c) ** 2))
 
 
 def _circles_file(dataset):

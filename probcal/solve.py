@@ -94,7 +94,7 @@ def marginal_covariance(problem: Problem, values, keys: list, file=None) -> np.n
     scale[scale == 0] = 1.0
     R = np.linalg.qr(A / scale, mode="r")
     d = np.abs(np.diag(R))
-    if d.min(initial=1.0) < 1e-10 * d.max(initial=1.0):
+    if A.shape[0] < A.shape[1] or d.min(initial=1.0) < 1e-10 * d.max(initial=1.0):
         raise CalibrationError(file, "the covariance cannot be computed: the data leave a "
                                      "direction of the frames or parameters undetermined")
     Rinv = np.linalg.inv(R)

@@ -200,3 +200,42 @@ def test_residuals_and_chi_square_are_reported():
     assert 0.001 < r.fit["p_value"] < 0.999
     w = res.loc[res["kind"] != "axis", "whitened"]
     assert 0.8 < np.sqrt(np.mean(w ** 2)) < 1.2
+
+
+def test_frames_yaml_guesses_start_the_fit_where_the_registration_cannot():
+    """Open loop with only the wrist moving (puma560: the flange stays within a few
+    centimetres): registering from a zero marker offset fails, and without frames.yaml
+    that is a clear error; with frames.yaml's marker guess the start is registered from
+    it and the calibration fits to the noise (FORMAT.md: frames.yaml holds nominal
+    guesses). A guess worse than the registration is not taken."""
+    from dataclasses import replace
+
+    from probcal.dataset import Frames
+    from probcal.problem import initial_values, measurements
+
+    ds = simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 1, poses=40)
+    names = [j.name for j in ds.arm.joints]
+    rng = np.random.default_rng(3)
+    q = np.tile(rng.uniform(-1, 1, 6), (40, 1))
+    q[:, 3:] += rng.uniform(-1.5, 1.5, (40, 3))                 # wrist only
+    T, M = ds.truth_frames.trackers["tracker"], ds.truth_frames.markers["m1"]
+    F = kin.forward(ds.truth_arm, q)
+    xyz = np.einsum("ij,nj->ni", T[:3, :3], F[:, :3, :3] @ M[:3, 3] + F[:, :3, 3]) + T[:3, 3]
+    poses = ds.poses.copy()
+    poses[names] = q
+    sigma = ds.sensors.poses["position_sigma"]
+    poses[["x", "y", "z"]] = xyz + rng.normal(0.0, sigma, xyz.shape)
+    wrist = replace(ds, poses=poses, frames=Frames())
+    with pytest.raises(CalibrationError, match="collinear"):
+        calibrate(wrist)
+    guessed = replace(wrist, frames=Frames(markers={"m1": ds.frames.markers["m1"]}))
+    res = calibrate(guessed)
+    assert res.fit["position_rms_after"]["open-loop"] < 2 * sigma
+    assert 0.001 < res.fit["p_value"] < 0.999, res.fit["p_value"]
+    # on data the registration handles, a poor tracker guess is not the start
+    bad = replace(ds, frames=Frames(trackers={"tracker": np.eye(4)}))
+    meas = measurements(bad, None)
+    start = initial_values(bad, meas).trackers["tracker"]
+    assert np.allclose(start, initial_values(replace(ds, frames=Frames()), meas)
+                       .trackers["tracker"])
+    assert not np.allclose(start, np.eye(4), atol=1e-2)

@@ -171,3 +171,21 @@ def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range()
     dh = [n for n in truth if n in p.index and p.loc[n, "identifiable"]]
     z = np.array([(p.loc[n, "estimate"] - truth[n]) / p.loc[n, "std"] for n in dh])
     assert len(dh) > 10 and np.abs(z).max() < 4.5, z
+
+
+def test_a_sensor_frame_guess_that_fits_the_torques_worse_is_not_the_start():
+    """frames.yaml's ft_sensor is a candidate start (probcal.problem): taken only when it
+    fits tau = J_F^T w + c better than the closed form's registration of the axes."""
+    from dataclasses import replace
+
+    from probcal.dataset import Frames
+    from probcal.problem import initial_values, measurements
+    from probcal.simulate import simulate
+    ds = simulate(builtin_arm("sarcos5"), ["jmm"], "ideal", 2, jmm_repeats=4)
+    meas = measurements(ds, None)
+    plain = initial_values(replace(ds, frames=Frames()), meas).sensor2base
+    poor = initial_values(replace(ds, frames=Frames(ft_sensor=np.eye(4))), meas).sensor2base
+    np.testing.assert_allclose(poor, plain)
+    truth = replace(ds, arm=ds.truth_arm, frames=Frames(ft_sensor=ds.truth_frames.ft_sensor))
+    start = initial_values(truth, measurements(truth, None)).sensor2base
+    np.testing.assert_allclose(start, ds.truth_frames.ft_sensor, atol=1e-3)
