@@ -3,12 +3,8 @@
 [--predictive-cv]"""
 from __future__ import annotations
 
-from probcal.calibration import calibrate
 from probcal.commands.args import positive_float, positive_int
-from probcal.dataset import NOT_A_RESULT, check_replaceable, load
 from probcal.errors import ProbcalError
-from probcal.results import write_result
-from probcal.summary import summary_text
 
 
 def register(sub):
@@ -101,7 +97,11 @@ def _folds(args) -> int:
 
 
 def run(args) -> int:
-    from probcal import selection
+    from probcal import selection                 # the library, on use (fast --help)
+    from probcal.calibration import calibrate
+    from probcal.dataset import NOT_A_RESULT, check_replaceable, load
+    from probcal.results import write_result
+    from probcal.summary import summary_text
 
     check_replaceable(args.out, foreign=NOT_A_RESULT)         # before the work, not after
     if args.robust_k is not None and args.robust is None:
