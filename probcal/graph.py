@@ -34,7 +34,10 @@ from probcal.model.arm import Arm
 
 METHODS = ("open-loop", "cpa", "jmm")
 WRENCH_CHUNK = 8      # JMM trials per static-wrench factor (each with its true-wrench variable)
-PRELOAD_PRIOR = 100.0  # JMM n < 6: sigma of the preload's gauge prior, in wrench sigmas
+# JMM n < 6: sigma of the preload's gauge prior, in wrench sigmas. Loose against the data
+# (the trials hold w0's other part to sigma / sqrt(K)), and no looser: at 100 GTSAM's
+# Marginals found the system indeterminate and the dense fallback grew as K^3.
+PRELOAD_PRIOR = 10.0
 S = gtsam.symbol
 
 

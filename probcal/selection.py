@@ -63,6 +63,7 @@ Everything is SI inside; tables for printing and fit.yaml are in the dataset's u
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -381,7 +382,6 @@ def calibrate_model(dataset: Dataset, model: str = "full", methods=None, *,
     """
     if model not in MODELS:
         raise ProbcalError(None, f"unknown model {model!r} (use {', '.join(MODELS)})")
-    import time
     t0 = time.perf_counter()
     units = dataset.arm.units
     selection = None
@@ -460,7 +460,6 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
     if not 2 <= folds <= n_poses:
         raise CalibrationError(file, f"--folds must be between 2 and the number of poses "
                                      f"({n_poses}), got {folds}")
-    import time
     t0 = time.perf_counter()
     cand, vf = _candidate_of(result)
     fold = pose_folds(dataset.poses, folds)
@@ -530,6 +529,7 @@ def select_joint_sigma(dataset: Dataset, methods=None, *, rung: str = "full",
     """The revolute joint-reading sigma (rad) of ``sigmas`` with the smallest error on
     poses not fitted (as :func:`select_model`, one rung); and fit.yaml's
     ``joint_sigma_selection`` mapping (angles in the dataset's units)."""
+    t0 = time.perf_counter()
     units = dataset.arm.units
     stated = float(dataset.sensors.joints["sigma"])
     rows, best = [], None
@@ -549,7 +549,8 @@ def select_joint_sigma(dataset: Dataset, methods=None, *, rung: str = "full",
     info = {"criterion": "validation" if validation is not None else "cross-validation",
             "folds": None if validation is not None else folds, "rung": rung,
             "angle_unit": units.angle, "length_unit": units.length,
-            "chosen": best[0] / units.angle_scale, "candidates": rows}
+            "chosen": best[0] / units.angle_scale, "candidates": rows,
+            "seconds": time.perf_counter() - t0}
     return best[0], info
 
 

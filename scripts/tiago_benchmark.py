@@ -22,8 +22,9 @@ Scoring is independent of probcal: plain numpy forward kinematics of the result 
 ``arm.yaml`` and ``frames.yaml`` (FORMAT.md: ``T = base2tracker(qualisys) A_1 ... A_n
 marker2last(p1)``) against point 1 (BL = x1, y1, z1) of the four CSV files as shipped:
 the norm RMSE in mm, beside FIGAROH's (registration only, joint offsets, full parameters).
-Times: probcal's solve (fit.yaml ``seconds.with_selection``: the model selection and the
-final fit, or ``seconds.total`` for a plain calibration) and
+Times: probcal's solve (fit.yaml ``seconds.with_selection``: the model selection, the
+joint-sigma search with ``--joint-sigma auto``, and the final fit; or ``seconds.total``
+for a plain calibration) and
 the wall time of the ``probcal calibrate`` process (Python start-up and imports included).
 
 Then the predicted uncertainty of point 1 at every held-out pose (probcal.analysis.

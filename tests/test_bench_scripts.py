@@ -33,3 +33,21 @@ def test_bench_kinematics_rejects_bad_sizes():
     r = run("--sizes", "10,abc")
     assert r.returncode == 2
     assert "--sizes" in r.stderr
+
+
+def test_bench_scaling_tiny():
+    """Two sizes of the 5-joint JMM case: the table and the exponents are printed, and
+    peak memory (tracemalloc: deterministic, unlike time) grows linearly; the K^2 memory
+    of the dense covariance fallback it once took gave an exponent of 1.8."""
+    r = subprocess.run([sys.executable, str(SCRIPTS / "bench_scaling.py"), "--cases", "jmm5",
+                        "--scales", "1,2", "--repeats", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode in (0, 1), r.stderr
+    out = r.stdout
+    assert out.startswith("jmm5: sarcos5, jmm"), out
+    rows = re.findall(r"^ +(\d+) +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+  ", out,
+                      re.M)
+    assert rows == ["100", "200"], out
+    m = re.search(r"exponents: cpu N\^(-?\d+\.\d+) \((?:NOT )?linear\), peak memory "
+                  r"N\^(-?\d+\.\d+) \(linear\)", out)
+    assert m, out

@@ -419,3 +419,29 @@ def test_cpa_through_the_file_format(tmp_path):
         loaded.circles = loaded.circles[(loaded.circles.sweep != "j2")
                                         | (loaded.circles.pose <= 2)]
         cpa_calibrate(loaded)
+
+
+def test_circle_and_line_fits_take_memory_linear_in_the_points():
+    """The plane, circle and line fits of a sweep keep no points x points matrix (a full
+    SVD's U did: 3.2 GB at 20000 points); peak memory (tracemalloc) grows with the points."""
+    import tracemalloc
+
+    from probcal.classic.cpa import fit_circle, fit_line
+    rng = np.random.default_rng(0)
+
+    def peak(fit, n):
+        t = np.linspace(0.0, 1.5, n)
+        if fit is fit_circle:
+            pts = np.column_stack([0.3 * np.cos(t), 0.3 * np.sin(t), np.zeros(n)])
+        else:
+            pts = np.column_stack([t, 0.5 * t, np.zeros(n)])
+        pts = pts + rng.normal(0.0, 1e-5, pts.shape)
+        tracemalloc.start()
+        fit(pts, t)
+        out = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        return out
+
+    for fit in (fit_circle, fit_line):
+        small, large = peak(fit, 1000), peak(fit, 8000)
+        assert large < 12 * small, (fit.__name__, small, large)

@@ -111,6 +111,25 @@ def test_auto_model_chosen_on_validation(work):
     assert rmse[1] <= 3.7 and rmse[2] <= 3.4 and rmse[3] <= 2.9, rmse
 
 
+def test_the_documented_user_path_with_the_joint_sigma_chosen_on_validation(work):
+    """The held-out benchmark's user path (docs/real-robot.md): --model auto --validation
+    --joint-sigma auto chooses 0.5 mrad and the flange rung on the validation session;
+    point 1 is then at or below FIGAROH's full model on validation and the 14:03
+    confirmation (3.07, 2.83 mm) and 0.12 mm above it on 15:04 (docs/tiago.md says why).
+    fit.yaml's with_selection counts both searches."""
+    res = calibrate(work, "train", "user", "--model", "auto", "--validation",
+                    work / "validation", "--joint-sigma", "auto")
+    fit = yaml.safe_load((res / "fit.yaml").read_text())
+    sel = fit["joint_sigma_selection"]
+    assert sel["criterion"] == "validation" and sel["rung"] == "full"
+    assert sel["chosen"] == pytest.approx(np.degrees(5e-4))          # deg: arm.yaml units
+    assert fit["model"]["name"] == "flange"
+    assert fit["seconds"]["with_selection"] > sel["seconds"] > fit["seconds"]["total"]
+    rmse = bench.score(res)
+    assert rmse[1] <= FULL[1] and rmse[2] <= FULL[2], rmse
+    assert rmse[3] < 2.6, rmse
+
+
 def test_auto_default_cross_validation(work, capsys):
     res = calibrate(work, "train", "auto-cv", "--model", "auto", "--folds", "5")
     fit = yaml.safe_load((res / "fit.yaml").read_text())

@@ -189,3 +189,27 @@ def test_a_sensor_frame_guess_that_fits_the_torques_worse_is_not_the_start():
     truth = replace(ds, arm=ds.truth_arm, frames=Frames(ft_sensor=ds.truth_frames.ft_sensor))
     start = initial_values(truth, measurements(truth, None)).sensor2base
     np.testing.assert_allclose(start, ds.truth_frames.ft_sensor, atol=1e-3)
+
+
+def test_five_dof_covariance_comes_from_gtsam_marginals(monkeypatch):
+    """The preload's gauge prior keeps the 5-DOF JMM graph determinate for GTSAM's
+    Marginals, so probcal.solve never takes its dense fallback there (which grew as K^3
+    in time and K^2 in memory with the trials)."""
+    import probcal.solve as solve_module
+    from probcal.calibration import calibrate
+    from probcal.simulate import simulate
+    real, failures = solve_module.gtsam.Marginals, []
+
+    def counted(*args):
+        try:
+            return real(*args)
+        except RuntimeError:
+            failures.append(1)
+            raise
+
+    monkeypatch.setattr(solve_module.gtsam, "Marginals", counted)
+    for repeats in (4, 16):
+        res = calibrate(simulate(builtin_arm("sarcos5"), ["jmm"], "ideal", 0,
+                                 jmm_repeats=repeats))
+        assert 0.001 < res.fit["p_value"] < 0.999
+    assert failures == []

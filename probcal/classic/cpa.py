@@ -158,7 +158,7 @@ def _pratt(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
     s0 = np.sqrt(np.mean(np.sum(X ** 2, axis=1)))
     X = X / s0
     M = np.column_stack([np.sum(X ** 2, axis=1), X, np.ones(len(X))])
-    _, s, Vt = np.linalg.svd(M, full_matrices=True)
+    _, s, Vt = np.linalg.svd(M, full_matrices=len(M) < 4)       # Vt 4 x 4, no N x N U
     s = np.concatenate([s, np.zeros(4 - len(s))])
     if s[3] <= 1e-12 * s[0]:
         A = Vt[3]
@@ -277,7 +277,7 @@ def fit_circle(points, readings, *, point_sigma: float | None = None,
     points, readings = _check_inputs(points, readings, joint, file, 3)
     centroid = points.mean(axis=0)
     X = points - centroid
-    _, s, Vt = np.linalg.svd(X, full_matrices=True)
+    _, s, Vt = np.linalg.svd(X, full_matrices=False)                  # N >= 3: Vt 3 x 3
     if s[1] <= _COLLINEAR_TOL * s[0]:
         raise CalibrationError(file, f"sweep {joint}: the {len(points)} points are collinear; "
                                f"no circle (is the marker on the joint axis, or the joint "
@@ -335,7 +335,7 @@ def fit_line(points, readings, *, point_sigma: float | None = None,
     points, readings = _check_inputs(points, readings, joint, file, 2)
     centroid = points.mean(axis=0)
     X = points - centroid
-    _, s, Vt = np.linalg.svd(X, full_matrices=True)
+    _, s, Vt = np.linalg.svd(X, full_matrices=False)                  # N >= 2: Vt[0], Vt[1]
     w = Vt[0]
     t = X @ w
     if t @ (readings - readings.mean()) < 0.0:

@@ -156,6 +156,9 @@ def run(args) -> int:
                                      / dataset.arm.units.angle_scale)
     if sigma_info is not None:
         result.fit["joint_sigma_selection"] = sigma_info
+        seconds = result.fit["seconds"]                # the whole selection, both searches
+        seconds["with_selection"] = seconds.get("with_selection", seconds["total"]) + \
+            sigma_info["seconds"]
     if args.predictive_cv:
         result.fit["predictive_variance"] = selection.predictive_variance_factor(
             dataset, result, methods, folds=args.folds, **kwargs)

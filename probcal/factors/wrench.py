@@ -137,7 +137,7 @@ def span_batches(arm, batch: WrenchBatch, q0, sensor2base) -> list[WrenchBatch]:
     if n >= 6 or len(batch.wrench) < n + 1:
         return []
     Wc = (batch.wrench - batch.wrench.mean(axis=0)).T               # (6, K)
-    U, s, _ = np.linalg.svd(Wc, full_matrices=True)
+    U, s, _ = np.linalg.svd(Wc, full_matrices=Wc.shape[1] < 6)     # U 6 x 6, no K x K
     if s[n - 1] <= 0 or s[n - 1] < 1e6 * np.finfo(float).eps * s[0]:
         return []
     Sw = batch.wrench_sigma ** 2
