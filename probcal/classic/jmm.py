@@ -153,8 +153,9 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
     (about sqrt(m) + sqrt(6) for unit noise), else the data cannot fix J in that
     direction; and for n < 6, J is solved on every direction above it (module docstring).
     ``rank``: the number of directions of the differences to solve on instead (n < 6; at
-    least n, at most 6). Raises CalibrationError naming ``file`` for too few or dependent trials and
-    for a singular configuration (condition number of dW or J above ``max_cond``).
+    least n, at most 6). Raises CalibrationError naming ``file`` for too few or dependent
+    trials and for a singular configuration (condition number of dW or J above
+    ``max_cond``).
     """
     T = np.atleast_2d(np.asarray(T, dtype=float))
     W = np.asarray(W, dtype=float)
@@ -187,7 +188,7 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
                       f"value {sw[r - 1]:.3g} < noise floor {floor:.3g}; condition number "
                       f"{cond:.3g}): the configuration is singular or the applied torques too "
                       f"small")
-    n_r = r
+    n_r = r                                           # the seed's rank: min(n, 6)
     if rank is None:
         rank = r if wrench_sigma is None else max(r, min(int(np.sum(sw >= floor)), 6))
     rank = min(max(int(rank), r), 6, rank_needed)
