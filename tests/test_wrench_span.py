@@ -138,7 +138,8 @@ def test_cli_can_turn_the_wrench_model_off(tmp_path):
     assert rows == [K * 11, K * 5]
 
 
-def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range():
+def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range(tmp_path,
+                                                                              capsys):
     """FORMAT.md's JMM rows only say tau = J_F^T w + c: a wrench may carry a part in
     null(J_F^T) (a preload varying between trials, a compliant clamp). Such data are not
     the seed's 5-DOF model: the closed form then solves J on every wrench direction above
@@ -171,6 +172,15 @@ def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range()
     dh = [n for n in truth if n in p.index and p.loc[n, "identifiable"]]
     z = np.array([(p.loc[n, "estimate"] - truth[n]) / p.loc[n, "std"] for n in dh])
     assert len(dh) > 10 and np.abs(z).max() < 4.5, z
+    # the summary and the report say so
+    from probcal.cli import main
+    from probcal.dataset import write
+    write(beyond, tmp_path / "D")
+    assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R")]) == 0
+    assert "JMM wrench span not assumed: the trial wrenches span 6" in capsys.readouterr().out
+    assert main(["report", str(tmp_path / "R"), "--out", str(tmp_path / "r.html"),
+                 "--quiet"]) == 0
+    assert "JMM wrench span not assumed" in (tmp_path / "r.html").read_text(encoding="utf-8")
 
 
 def test_a_sensor_frame_guess_that_fits_the_torques_worse_is_not_the_start():

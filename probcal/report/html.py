@@ -195,6 +195,9 @@ def _fit_section(data, figures) -> str:
         return "".join(out)
     text, cls = _verdict(fit.get("p_value"), tested_noise(fit))
     out.append(_noise_scale_text(fit))
+    if isinstance(fit.get("wrench_span"), str):
+        out.append(f"<p>JMM wrench span {_e(fit['wrench_span'])} (fit.yaml "
+                   f"<code>wrench_span</code>).</p>")
     out.append(f"<p>χ² = {_num(fit['chi2'], '.2f')} on {fit.get('dof')} degrees of freedom, "
                f"p = {_num(fit.get('p_value'), '.3g')}: <b class=\"{cls}\">{_e(text)}</b>. "
                "The χ² sums every whitened residual squared (measurements, joint-reading "
