@@ -190,13 +190,13 @@ def read_yaml(file: str | Path) -> Any:
     return data
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` (UTF-8, ``\n`` line ends) next to ``path`` and rename it into place:
-    readers see the old or the new file, never a partial one."""
+def write_text_atomic(path: str | Path, text: str, encoding: str = "utf-8") -> None:
+    """Write ``text`` (UTF-8 unless told, ``\n`` line ends) next to ``path`` and rename it
+    into place: readers see the old or the new file, never a partial one."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:12]}")
     try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
+        with open(tmp, "w", encoding=encoding, newline="\n") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())

@@ -16,6 +16,8 @@ model with :func:`probcal.model.lines.lines_to_arm`. The result satisfies, for e
 """
 from __future__ import annotations
 
+import re
+
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -136,13 +138,36 @@ class URDFChain:
 
 
 # --- parsing ---------------------------------------------------------------------------
-def read_urdf(path) -> URDFModel:
-    """Parse a URDF file; raises ProbcalError naming the file for anything malformed."""
+_DECLARED_ENCODING = re.compile(rb"""^\s*<\?xml[^>]*\bencoding\s*=\s*["']([A-Za-z0-9._-]+)["']""")
+
+
+def read_urdf_text(path) -> tuple[str, str]:
+    """A URDF file's text and encoding: the one its XML declaration names, else UTF-8
+    (a byte-order mark allowed). Raises ProbcalError naming the file if it cannot be read
+    or decoded."""
     path = Path(path)
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as e:
         raise ProbcalError(path, f"cannot read the URDF ({e.strerror or e})") from None
+    m = _DECLARED_ENCODING.match(data[:400])
+    encoding = m.group(1).decode("ascii") if m else "utf-8"
+    try:
+        text = data.decode("utf-8-sig" if encoding.lower().replace("_", "-") == "utf-8"
+                           else encoding)
+    except LookupError:
+        raise ProbcalError(path, f"the XML declaration names an unknown encoding "
+                                 f"{encoding!r}") from None
+    except UnicodeDecodeError as e:
+        raise ProbcalError(path, f"not {encoding} text: byte {e.start} cannot be decoded "
+                                 f"({e.reason}); declare the file's encoding in its "
+                                 f"<?xml ...?> line") from None
+    return text, encoding
+
+
+def read_urdf(path) -> URDFModel:
+    """Parse a URDF file; raises ProbcalError naming the file for anything malformed."""
+    text, _ = read_urdf_text(path)
     return parse_urdf(text, file=str(path))
 
 
@@ -166,7 +191,7 @@ def parse_urdf(text: str, file: str = "<urdf>") -> URDFModel:
         raise ProbcalError(file, "the URDF has no <link>")
     joints, seen, child_of = [], set(), {}
     for el in root.findall("joint"):       # direct children only: not <transmission> ones
-        j = _parse_joint(el, file)
+        j = parse_joint(el, file)
         if j.name in seen:
             raise ProbcalError(file, f"joint {j.name!r} is defined twice")
         seen.add(j.name)
@@ -215,7 +240,9 @@ def _loop_message(joints) -> str:
     return f"the joints form a loop{where} (a URDF must be a tree)"
 
 
-def _parse_joint(el, file) -> URDFJoint:
+def parse_joint(el, file) -> URDFJoint:
+    """A ``<joint>`` element (ElementTree) as a :class:`URDFJoint`; ProbcalError naming
+    ``file`` if malformed."""
     name = el.get("name")
     if not name:
         raise ProbcalError(file, "a <joint> has no name")

@@ -27,6 +27,8 @@ hang from.
 """
 from __future__ import annotations
 
+import io
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +40,7 @@ from probcal.errors import ProbcalError
 from probcal.model import kinematics as kin
 from probcal.model.arm import Arm
 from probcal.spatial import invert_transform, make_transform, matrix_to_rpy, rot_z, so3_exp
-from probcal.urdf import URDFChain
+from probcal.urdf import URDFChain, parse_joint, read_urdf_text
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,8 +58,14 @@ class CalibratedChain:
 #: length (m), about a link, that weighs a link frame's orientation against its origin in
 #: the gauge fit (1 deg counts as 5 mm)
 AXIS_LENGTH = 0.3
-#: weight (per m or rad) of the ridge on the gauge's own parameters
+#: weight (per rad) of the ridge on the gauge's turns: it only picks one solution where
+#: the fit has a null space (the turns are naming choices; TIAGo's need radians)
 RIDGE = 1e-6
+#: weight (per m) of the ridge on each link's shift along its own axis, against the
+#: links' distances from nominal (m): on nearly parallel axes (a SCARA) sliding the chain
+#: along them, the mounting one way and every link back, bought a millimetre of link
+#: error for a metre of mounting (1.3 m measured); this keeps the shifts home
+SHIFT_RIDGE = 0.1
 
 
 def _turn_and_shift(phi: float, t: float) -> np.ndarray:
@@ -85,8 +93,10 @@ def _gauge(rides, y, link_nom) -> tuple[np.ndarray, np.ndarray]:
         W = np.array([_turn_and_shift(x[6 + 2 * k], x[7 + 2 * k]) for k in range(n)])
         return G, W, G @ rides @ W @ y
 
-    def residuals(x):         # a tiny ridge picks one solution where the fit has a null space
-        return np.concatenate([(_frame_points(links(x)[2]) - target).ravel(), RIDGE * x])
+    ridge = np.r_[np.full(6, RIDGE), np.tile([RIDGE, SHIFT_RIDGE], n)]
+
+    def residuals(x):
+        return np.concatenate([(_frame_points(links(x)[2]) - target).ravel(), ridge * x])
 
     x0 = np.zeros(6 + 2 * n)
     if np.abs(residuals(x0)).max() < 1e-12:          # already nominal
@@ -142,30 +152,74 @@ def _fmt(values) -> str:
     return " ".join(repr(float(v) + 0.0) for v in values)
 
 
+_COMMENT = re.compile(r"<!--.*?-->", re.S)
+#: an origin whose calibrated transform is within this of the file's (m, and rotation
+#: matrix entries) keeps its text: a nominal arm comes back byte for byte
+UNCHANGED = 1e-12
+
+
+def _root_span(text: str) -> tuple[int, int]:
+    """Where the ``<robot>`` element starts and ends in ``text`` (outside comments)."""
+    blanked = _COMMENT.sub(lambda m: " " * len(m.group()), text)   # same offsets
+    start = re.search(r"<robot[\s>/]", blanked)
+    end = blanked.rfind("</robot>")
+    if start is None:
+        return 0, len(text)
+    if end < 0:                                   # <robot/>: an empty element
+        end = blanked.index(">", start.start()) + 1
+    else:
+        end += len("</robot>")
+    return start.start(), end
+
+
 def calibrated_urdf_text(urdf_text: str, origins: dict, file: str = "<urdf>") -> str:
     """The URDF XML ``urdf_text`` with the ``<origin>`` of the joints in ``origins`` (name
-    -> 4x4, SI) replaced; comments and everything else kept."""
-    parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
+    -> 4x4, SI) replaced; comments, namespace prefixes and everything else kept, and the
+    text before and after ``<robot>`` (declaration, header comments) as it was."""
     try:
+        for _, (prefix, uri) in ET.iterparse(io.StringIO(urdf_text), events=("start-ns",)):
+            ET.register_namespace(prefix, uri)        # keep xmlns:xacro, not ns0
+        parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
         root = ET.fromstring(urdf_text, parser=parser)
     except ET.ParseError as e:
         raise ProbcalError(file, f"not valid XML ({e})") from None
+    except ValueError as e:                           # a prefix ET reserves (ns0, ...)
+        raise ProbcalError(file, f"cannot keep its namespace prefixes ({e})") from None
     found = set()
     for el in root.findall("joint"):
         name = el.get("name")
         if name not in origins:
             continue
+        found.add(name)
         origin = el.find("origin")
+        T = np.asarray(origins[name], dtype=float)
+        if np.abs(T - parse_joint(el, file).origin).max() < UNCHANGED:
+            continue                                  # as written: the text stays too
         if origin is None:
             origin = ET.SubElement(el, "origin")
-        T = np.asarray(origins[name], dtype=float)
         origin.set("xyz", _fmt(T[:3, 3]))
         origin.set("rpy", _fmt(matrix_to_rpy(T[:3, :3])))
-        found.add(name)
     missing = sorted(set(origins) - found)
     if missing:
         raise ProbcalError(file, f"no joint {', '.join(missing)} in the URDF")
-    return ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n"
+    start, end = _root_span(urdf_text)
+    body = _empty_tag_style(ET.tostring(root, encoding="unicode"), urdf_text[start:end])
+    return urdf_text[:start] + body + (urdf_text[end:] or "\n")
+
+
+def _empty_tag_style(body: str, original: str) -> str:
+    """ElementTree writes empty elements as ``<x />``; write ``<x/>`` where the original
+    mostly did (outside comments), so unchanged lines stay unchanged."""
+    blank = lambda t: _COMMENT.sub(lambda m: " " * len(m.group()), t)   # noqa: E731
+    b = blank(original)
+    spaced = b.count(" />")
+    if spaced >= b.count("/>") - spaced:
+        return body
+    out, last = [], 0
+    for m in re.finditer(" />", blank(body)):
+        out.append(body[last:m.start()])
+        last = m.start() + 1
+    return "".join(out) + body[last:]
 
 
 def write_calibrated_urdf(urdf_path, chain: URDFChain, arm: Arm, out) -> CalibratedChain:
@@ -174,10 +228,8 @@ def write_calibrated_urdf(urdf_path, chain: URDFChain, arm: Arm, out) -> Calibra
     from probcal.dataset import write_text_atomic
 
     urdf_path = Path(urdf_path)
-    try:
-        text = urdf_path.read_text()
-    except OSError as e:
-        raise ProbcalError(urdf_path, f"cannot read the URDF ({e.strerror or e})") from None
+    text, encoding = read_urdf_text(urdf_path)
     cal = calibrated_chain(chain, arm)
-    write_text_atomic(out, calibrated_urdf_text(text, cal.origins, str(urdf_path)))
+    write_text_atomic(out, calibrated_urdf_text(text, cal.origins, str(urdf_path)),
+                      encoding=encoding)
     return cal

@@ -198,3 +198,59 @@ def test_cli_to_urdf_bad_out_is_one_line(tmp_path, capsys, nominal_arm):
     code, _ = cli(capsys, "model", "to-urdf", nominal_arm, "--urdf", TIAGO_URDF, *TIP,
                   "--out", tmp_path / "new" / "cal.urdf")
     assert code == 0 and (tmp_path / "new" / "cal.urdf").is_file()
+
+
+@pytest.mark.parametrize("case", ["scara", "planar-parallel-y", "parallel-skew"])
+def test_parallel_axes_keep_the_mounting_home(case):
+    """Sliding a chain of (nearly) parallel axes along them, the mounting one way and
+    every link back, is almost free for the gauge fit; it once moved a SCARA's mounting
+    1.3 m to shave a millimetre off the links. The mounting now stays within millimetres."""
+    _, chain = _chain(case)
+    for seed in range(4):
+        arm = _perturbed(chain.arm, np.random.default_rng(seed))
+        cal = calibrated_chain(chain, arm)
+        moved = np.linalg.norm(cal.base2dh[:3, 3] - chain.base2dh[:3, 3])
+        assert moved < 0.02, (seed, moved)
+
+
+def test_the_file_around_the_chain_is_kept_byte_for_byte(tmp_path, capsys):
+    """to-urdf changes only the chain's origins: the nominal arm writes the file back
+    byte for byte (TIAGo's too); the text before and after <robot> (declaration, header
+    comments), namespace prefixes and the file's declared encoding are kept."""
+    _, chain = _chain("tiago")
+    text = TIAGO_URDF.read_text()
+    nominal = {j.name: j.origin for j in chain.moving_joints}
+    assert calibrated_urdf_text(text, nominal) == text
+    joints = synthetic_cases()["scara"]
+    body = make_urdf(joints, extra="<xacro:property name='k' value='1'/>")
+    body = body.replace('<?xml version="1.0"?>', "").replace(
+        '<robot name="synth">', '<robot name="synth" xmlns:xacro="http://www.ros.org/wiki/xacro">')
+    src = ('<?xml version="1.0" encoding="ISO-8859-1"?>\n<!-- M\u00fcller, 5 \u00b5m -->\n'
+           + body + "\n<!-- the end -->\n")
+    urdf = tmp_path / "latin1.urdf"
+    urdf.write_bytes(src.encode("latin-1"))
+    arm_yaml = tmp_path / "arm.yaml"
+    assert cli(capsys, "model", "from-urdf", urdf, "--base", "l0", "--tip", "l4", "--out",
+               arm_yaml)[0] == 0
+    text = arm_yaml.read_text().replace("a: 0.3,", "a: 0.301,")
+    arm_yaml.write_text(text)
+    out = tmp_path / "cal.urdf"
+    assert cli(capsys, "model", "to-urdf", arm_yaml, "--urdf", urdf, "--base", "l0", "--tip",
+               "l4", "--out", out)[0] == 0
+    written = out.read_bytes().decode("latin-1")
+    assert written.startswith('<?xml version="1.0" encoding="ISO-8859-1"?>\n'
+                              '<!-- M\u00fcller, 5 \u00b5m -->\n<robot ')
+    assert written.endswith("</robot>\n<!-- the end -->\n")
+    assert 'xmlns:xacro="http://www.ros.org/wiki/xacro"' in written
+    assert "<xacro:property" in written and "ns0" not in written
+    assert written != src
+
+
+def test_a_urdf_not_in_its_declared_encoding_is_a_one_line_error(tmp_path, capsys):
+    bad = tmp_path / "bad.urdf"
+    bad.write_bytes(make_urdf(synthetic_cases()["scara"]).replace(
+        'name="synth"', 'name="M\u00fcller"').encode("latin-1"))      # no encoding declared
+    code, err = cli(capsys, "model", "from-urdf", bad, "--base", "l0", "--tip", "l4", "--out",
+                    tmp_path / "a.yaml")
+    assert code == 2 and "\n" not in err and "not utf-8 text" in err and str(bad) in err
+    assert not (tmp_path / "a.yaml").exists()
