@@ -42,7 +42,7 @@ import os
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
@@ -312,6 +312,25 @@ class _Dask:
             self.client.cancel(futures)
 
 
+def _quiet_local_cluster(LocalCluster, n_workers: int):
+    """A LocalCluster of single-threaded worker processes that ignore Ctrl-C: the signal
+    goes to the whole process group, and workers that took it each printed a
+    KeyboardInterrupt traceback while this process stopped them anyway. (A process
+    started with SIGINT ignored keeps it ignored: Python installs its handler only over
+    the default.)"""
+    import logging
+    import signal
+
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        # dashboard_address ":0": any free port (the HTTP server starts anyway, and a
+        # taken default port 8787 would print a warning)
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                            dashboard_address=":0", silence_logs=logging.ERROR)
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 @contextmanager
 def executor(scheduler: str | None = None, workers: int | None = None):
     """Yield something with ``run(fn, chunks)`` yielding ``(chunk index, rows or
@@ -325,8 +344,6 @@ def executor(scheduler: str | None = None, workers: int | None = None):
     if scheduler is None and workers == 0:
         yield _Serial()
         return
-    import logging
-
     from dask.distributed import Client, LocalCluster
     cluster = None
     try:
@@ -337,11 +354,7 @@ def executor(scheduler: str | None = None, workers: int | None = None):
                 raise ProbcalError(None, f"cannot connect to the Dask scheduler at "
                                          f"{scheduler!r}: {_message(e)}") from None
         else:
-            # dashboard_address ":0": any free port (the HTTP server starts anyway, and a
-            # taken default port 8787 would print a warning)
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
-                                   threads_per_worker=1, processes=True,
-                                   dashboard_address=":0", silence_logs=logging.ERROR)
+            cluster = _quiet_local_cluster(LocalCluster, workers or os.cpu_count() or 1)
             client = Client(cluster)
         try:
             yield _Dask(client)
@@ -412,13 +425,19 @@ class BatchReport:
     repaired: int       # summary lines dropped on start (cut short, malformed, duplicate)
     seconds: float
     workers: int
+    failures: list = field(default_factory=list)   # (key, error) of the summary's error rows
 
-    def text(self) -> str:
+    def text(self, shown: int = 10) -> str:
         what = f"{self.ran} run ({self.ok} ok, {self.errors} error{'s' * (self.errors != 1)})"
         skip = f", {self.skipped} already done" if self.skipped else ""
         fix = f"; repaired {self.repaired} summary line(s)" if self.repaired else ""
-        return (f"batch: {self.total} asked, {what}{skip} in {self.seconds:.1f} s"
-                f"{fix}; summary {self.summary}")
+        lines = [f"batch: {self.total} asked, {what}{skip} in {self.seconds:.1f} s"
+                 f"{fix}; summary {self.summary}"]
+        lines += [f"  failed {key}: {error}" for key, error in self.failures[:shown]]
+        if len(self.failures) > shown:
+            lines.append(f"  ... and {len(self.failures) - shown} more (the summary's error "
+                         f"column)")
+        return "\n".join(lines)
 
 
 def _plain(x):
@@ -433,8 +452,11 @@ def _locked(out: Path):
             any(p.name != LOCK for p in out.iterdir()):
         raise ProbcalError(out, f"folder exists, is not empty and has no {SETTINGS}: not a "
                                 f"batch folder; use a new or empty --out")
-    out.mkdir(parents=True, exist_ok=True)
-    f = open(out / LOCK, "a+")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        f = open(out / LOCK, "a+")
+    except OSError as e:
+        raise ProbcalError(out, f"cannot create the batch folder: {e.strerror or e}") from None
     try:
         try:
             import fcntl
@@ -516,11 +538,13 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
             log.close()
             bar.close()
         final = SummaryLog(out / SUMMARY, columns).open()
-        failed = sum(r["status"] != "ok" for r in final.values())
+        failures = [(str(k), str(r.get("error") or "error")) for k, r in final.items()
+                    if r["status"] != "ok"]
     return BatchReport(out=out, summary=out / SUMMARY, total=len(keys),
                        skipped=len(keys) - len(run_keys), ran=n_ok + n_err, ok=n_ok,
-                       errors=n_err, failed=failed, repaired=log.dropped,
-                       seconds=time.perf_counter() - t0, workers=n_workers)
+                       errors=n_err, failed=len(failures), repaired=log.dropped,
+                       seconds=time.perf_counter() - t0, workers=n_workers,
+                       failures=failures)
 
 
 def _remove_leftovers(out: Path) -> None:
@@ -571,6 +595,11 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     out = Path(out)
     names = dataset_names(datasets)
     methods = list(methods) if methods else None
+    from probcal.graph import METHODS
+    unknown = [m for m in methods or [] if m not in METHODS]
+    if unknown:                      # before the folder records them as its settings
+        raise ProbcalError(None, f"unknown method {', '.join(map(repr, unknown))} (use any "
+                                 f"of {', '.join(METHODS)})")
     settings = {"methods": methods, "robust": robust, "robust_k": robust_k,
                 "max_iterations": int(max_iterations)}
     kwargs = {"methods": methods, "robust": robust, "robust_k": robust_k,
@@ -580,6 +609,12 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
         return str(names[name]), {"out": str((out / name).resolve()), **kwargs}
 
     def complete(name, row):
+        source = row.get("source")
+        if source and Path(str(source)) != names[name]:
+            raise ProbcalError(out / SUMMARY, f"already holds {name!r} calibrated from "
+                                              f"{source}, not from {names[name]} (result "
+                                              f"folders are named after dataset folders): "
+                                              f"use another --out")
         return row["status"] != "ok" or is_complete_result(out / name)
 
     return _run(out, "calibrate", settings, CALIBRATE_COLUMNS, list(names), todo, complete,

@@ -185,6 +185,31 @@ def test_kill_and_resume_gives_every_row_once(tmp_path):
         assert (out / n / "fit.yaml").stat().st_mtime_ns == t
 
 
+def test_ctrl_c_on_a_dask_run_is_one_line(tmp_path):
+    """Ctrl-C reaches the whole process group: the local Dask workers ignore it (they
+    printed a KeyboardInterrupt traceback each) and the command says 'interrupted'."""
+    out = tmp_path / "MC"
+    proc = subprocess.Popen([*PROBCAL, "batch", "simulate", "--arm", "sarcos5", "--seeds",
+                             "0:5000", "--poses", "60", "--out", str(out), "--workers", "2"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while _data_rows(out) < 20:                  # the workers are running tasks
+            assert proc.poll() is None, proc.stderr.read().decode()
+            assert time.monotonic() < deadline, "no summary rows appeared"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    err = err.decode()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "probcal: interrupted"
+
+
 # --- batch simulate -------------------------------------------------------------------------
 def test_batch_simulate_rows_resume_and_keep_results(tmp_path):
     arm = builtin_arm("sarcos5")
@@ -263,3 +288,30 @@ def test_mc_speedup_script_smoke(tmp_path):
     for n, r in ((1, 0), (1, 1), (2, 0), (2, 1)):
         df = read_summary(tmp_path / f"workers-{n}" / f"run-{r}")
         assert sorted(df["seed"]) == list(range(6)) and (df["status"] == "ok").all()
+
+
+def test_batch_calibrate_names_failures_and_refuses_what_it_cannot_do(tmp_path, capsys):
+    """The failed datasets and why are printed (not only in summary.csv); an unknown
+    --methods is a usage error before the folder records it; a different dataset under a
+    name the folder already holds is refused, not skipped; an --out below a file is one
+    line."""
+    data = make_datasets(tmp_path, 1, broken=True)
+    out = tmp_path / "R"
+    assert main(["batch", "calibrate", *map(str, data), "--out", str(out), "--workers",
+                 "0"]) == 1
+    text = capsys.readouterr().out
+    assert "  failed bad: " in text and "arm.yaml" in text
+    assert main(["batch", "calibrate", str(data[0]), "--out", str(tmp_path / "M"),
+                 "--methods", "bogus", "--workers", "0"]) == 2
+    assert "unknown method 'bogus'" in capsys.readouterr().err
+    assert not (tmp_path / "M").exists()
+    other = make_datasets(tmp_path / "other", 1)                     # another "ds0"
+    assert main(["batch", "calibrate", str(other[0]), "--out", str(out), "--workers",
+                 "0"]) == 2
+    err = capsys.readouterr().err
+    assert "already holds 'ds0' calibrated from" in err and "\n" not in err.strip()
+    (tmp_path / "afile").write_text("x")
+    assert main(["batch", "calibrate", str(data[0]), "--out", str(tmp_path / "afile" / "sub"),
+                 "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot create the batch folder" in err and "\n" not in err.strip()

@@ -11,7 +11,8 @@ RESULTS holds summary.csv (one row per dataset or seed, appended as each task fi
 batch.yaml (the settings) and the result folders. Re-run the same command to resume a
 killed run: rows with status ok (and a complete result folder) are skipped, error rows
 are retried (unless --keep-errors), a line cut short by the kill is repaired.
-Exit status: 0 when every row is ok, 1 when some failed (see the summary's error column).
+Exit status: 0 when every row is ok, 1 when some failed (named on the terminal and in the
+summary's error column), 2 for a usage or setup error (nothing run).
 """
 
 
@@ -65,7 +66,7 @@ def register(sub) -> None:
                                   "and write RESULTS/summary.csv (fit, and NEES and psi "
                                   "against truth/ when present).",
                       epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    c.add_argument("datasets", nargs="+", metavar="DATASET", help="dataset folders (FORMAT.md)")
+    c.add_argument("datasets", nargs="+", metavar="DATASET", help="dataset folders (docs/format.md)")
     c.add_argument("--methods", help="comma-separated subset of open-loop,cpa,jmm "
                                      "(default: all present in each dataset)")
     _common(c)

@@ -12,7 +12,7 @@ def register(sub):
                        description="Calibrate the arm of a dataset folder with every method "
                                    "present (open-loop, cpa, jmm) fused in one factor graph, "
                                    "or the methods named, and write a result folder.")
-    p.add_argument("dataset", help="dataset folder (FORMAT.md)")
+    p.add_argument("dataset", help="dataset folder (docs/format.md)")
     p.add_argument("--out", required=True, help="result folder to write (replaced atomically)")
     p.add_argument("--methods", help="comma-separated subset of open-loop,cpa,jmm "
                                      "(default: all present)")

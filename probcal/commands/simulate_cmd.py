@@ -33,7 +33,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "simulate", help="write a synthetic dataset (open loop, CPA, JMM) with its truth",
         description="Simulate the seed's calibration experiments on an arm and write a\n"
-                    "FORMAT.md dataset folder: arm.yaml (the nominal model), frames.yaml\n"
+                    "dataset folder (docs/format.md): arm.yaml (the nominal model), frames.yaml\n"
                     "(rough guesses), sensors.yaml, poses.csv (open loop), circles.csv (CPA),\n"
                     "wrenches.csv (JMM) and truth/ (the true arm and frames behind them).",
         epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
