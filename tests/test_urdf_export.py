@@ -130,6 +130,11 @@ def test_cli_writes_a_urdf_that_predicts_what_the_result_predicts(tiago_result, 
     arm, frames = res["arm"], res["frames"]
     chain = urdf_chain(TIAGO_URDF, "base_footprint", "wrist_ft_tool_link")
     cal = calibrated_chain(chain, arm)
+    # how far the tip link moved on the last DH frame (what tool offsets in it follow)
+    moved = np.linalg.norm((invert_transform(chain.tip2last) @ cal.tip2last)[:3, 3]) * 1e3
+    m = re.search(r"the wrist_ft_tool_link link on the last DH frame: moved ([0-9.e+-]+) mm",
+                  text)
+    assert m and float(m.group(1)) == pytest.approx(moved, rel=1e-3), text
     q = random_q(chain, np.random.default_rng(5), 30)
     T = urdf_forward(parse_urdf(out.read_text()), q, "base_footprint", "wrist_ft_tool_link")
     base_in_tracker = frames.trackers["qualisys"] @ invert_transform(cal.base2dh)

@@ -236,6 +236,11 @@ def run_to_urdf(args) -> int:
     print(f"the chain's mounting on {base} (a tracker cannot see it; chosen nearest the "
           f"nominal): moved {np.linalg.norm(gauge[:3, 3]) / L:.4g} {units.length}, turned "
           f"{np.linalg.norm(so3_log(gauge[:3, :3])) / A:.4g} {units.angle}")
+    tip_move = invert_transform(chain.tip2last) @ cal.tip2last     # the tip link on frame n
+    print(f"the {args.tip} link on the last DH frame: moved "
+          f"{np.linalg.norm(tip_move[:3, 3]) / L:.4g} {units.length}, turned "
+          f"{np.linalg.norm(so3_log(tip_move[:3, :3])) / A:.4g} {units.angle} (a tool or "
+          f"marker defined in the {args.tip} link moves with it)")
     base_in_dh = invert_transform(cal.base2dh)
     for name, T in frames.trackers.items():
         print(f"tracker {name}: {base} in the tracker frame:  "
