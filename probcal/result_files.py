@@ -143,7 +143,10 @@ def read_parameters(file: Path, arm: Arm) -> pd.DataFrame:
     return table
 
 
-def read_covariance(file: Path, parameters: pd.DataFrame) -> pd.DataFrame:
+def read_covariance(file: Path, parameters: pd.DataFrame, combined=()) -> pd.DataFrame:
+    """covariance.csv (``combined`` empty: every identifiable parameter, no other), or
+    prediction_covariance.csv (``combined``: fit.yaml's parameters estimated only in
+    combination with held ones, which it also holds)."""
     df = _read_csv(file, index_col=0)
     rows, cols = list(df.index), list(df.columns)
     if len(rows) != len(cols):
@@ -155,7 +158,8 @@ def read_covariance(file: Path, parameters: pd.DataFrame) -> pd.DataFrame:
         raise DatasetError(file, f"row {off + 1} is {rows[off]!r} but column {off + 1} is "
                                  f"{cols[off]!r}: rows and columns must name the same "
                                  f"parameters in the same order")
-    estimated = parameters.loc[parameters["identifiable"], "name"].tolist()
+    estimated = parameters.loc[parameters["identifiable"], "name"].tolist() + \
+        [n for n in combined if n in set(parameters["name"])]
     extra = [n for n in rows if n not in set(estimated)]
     if extra:
         raise DatasetError(file, f"names {', '.join(extra[:5])}"

@@ -6,6 +6,9 @@
 | frames.yaml       | estimated trackers, markers and ft_sensor |
 | parameters.csv    | name, nominal, estimate, std, identifiable (std empty when not identifiable) |
 | covariance.csv    | covariance of the estimated parameters (header: empty cell, then names) |
+| prediction_covariance.csv | probcal extension, only when fit.yaml ``combined`` is not empty:
+|                   | covariance.csv's layout over those parameters too (estimated only in
+|                   | combination with held ones), for propagating to predictions |
 | residuals.csv     | probcal extension: whitened residual of every measurement component |
 | fit.yaml          | probcal extension: chi-square test, per-method chi-square, held parameters
 |                   | and why, iterations, timings, methods, robust kernel; model selection and
@@ -29,6 +32,9 @@ from probcal.solve import Result
 from probcal.units import Units
 
 
+PREDICTION_COVARIANCE = "prediction_covariance.csv"
+
+
 def _unit_scale(kinds, units: Units) -> np.ndarray:
     return np.array([units.scale(k) for k in kinds])
 
@@ -42,10 +48,12 @@ def parameters_in_units(result: Result, units: Units) -> pd.DataFrame:
                          "identifiable": p["identifiable"].astype(bool)})
 
 
-def covariance_in_units(result: Result, units: Units) -> pd.DataFrame:
-    kinds = result.parameters.set_index("name").loc[result.covariance.index, "kind"]
+def covariance_in_units(result: Result, units: Units, covariance=None) -> pd.DataFrame:
+    """``covariance`` (default: the result's, identifiable parameters) in ``units``."""
+    cov = result.covariance if covariance is None else covariance
+    kinds = result.parameters.set_index("name").loc[cov.index, "kind"]
     s = _unit_scale(kinds, units)
-    return result.covariance / np.outer(s, s)
+    return cov / np.outer(s, s)
 
 
 def result_frames(result: Result) -> Frames:
@@ -81,6 +89,13 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
         cov = covariance_in_units(result, units)
         cov.index.name = ""
         write_csv_atomic(tmp / "covariance.csv", cov, index=True)
+        full = result.covariance_all
+        if full is not None and len(full.index) > len(cov.index):
+            # the parameters estimated only in combination with held ones are left out of
+            # covariance.csv (no std of their own) but move predictions: keep them apart
+            full = covariance_in_units(result, units, full)
+            full.index.name = ""
+            write_csv_atomic(tmp / PREDICTION_COVARIANCE, full, index=True)
         write_csv_atomic(tmp / "residuals.csv", result.residuals)
         write_yaml_atomic(tmp / "fit.yaml", fit_summary(result, units))
     return path
@@ -110,6 +125,10 @@ def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
         out["residuals"] = rf.read_residuals(path / "residuals.csv")
     if (path / "fit.yaml").is_file():
         out["fit"] = rf.read_fit(path / "fit.yaml")
+    if (path / PREDICTION_COVARIANCE).is_file():
+        combined = (out.get("fit") or {}).get("combined") or []
+        out["prediction_covariance"] = rf.read_covariance(
+            path / PREDICTION_COVARIANCE, out["parameters"], combined=combined)
     frames_file = path / "frames.yaml"
     if frames_file.is_file():
         out["frames"] = Frames.from_dict(read_yaml(frames_file), arm.units, frames_file)

@@ -40,11 +40,18 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
         lines.append(f"  open-loop marker position RMS: {_fmt_len(b, units)} -> {_fmt_len(a, units)}")
     p = result.parameters
     dh = p[~p["name"].str.startswith(("tracker.", "marker.", "ft_sensor."))]
-    held = list(dh.loc[~dh["identifiable"], "name"])
+    combined = set(fit.get("combined") or [])
+    held = [n for n in dh.loc[~dh["identifiable"], "name"] if n not in combined]
+    joint = [n for n in dh["name"] if n in combined]
     lines.append(f"  parameters: {int(dh['identifiable'].sum())} DH estimated, {len(held)} held"
-                 f" (not identifiable from this data), {len(p) - len(dh)} frame parameters")
+                 f" (not identifiable from this data), "
+                 + (f"{len(joint)} estimated only in combination with held ones (no std of "
+                    f"their own), " if joint else "")
+                 + f"{len(p) - len(dh)} frame parameters")
     if held:
         lines.append(f"  held: {', '.join(held)}")
+    if joint:
+        lines.append(f"  combined: {', '.join(joint)}")
     if fit.get("wrench_span"):
         lines.append(f"  JMM wrench span {fit['wrench_span']}")
     if fit.get("noise_scale"):

@@ -208,3 +208,27 @@ def test_a_marker_the_result_has_no_frame_for_is_named(folders, tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "has no frame for marker 'zz'" in err
     assert "markers m1, m2, calibrated with open-loop" in err, err
+
+
+def test_a_result_with_combined_parameters_predicts_from_its_folder(tmp_path):
+    """puma560 open loop: j2 and j3 are parallel, so j2.d is estimated only in
+    combination with held parameters (fit.yaml combined) and covariance.csv leaves it out.
+    The result folder's prediction_covariance.csv keeps it, so evaluate's predicted
+    uncertainty from the folder equals the in-memory Result's (before it had none)."""
+    from probcal.analysis.prediction import predict_positions
+    from probcal.results import PREDICTION_COVARIANCE
+    from probcal.simulate import simulate_holdout
+    ds, held_out = simulate_holdout(builtin_arm("puma560"), ["open-loop"], "ideal", 3,
+                                    holdout=60, poses=120)
+    res = calibrate(ds)
+    assert res.fit["combined"], res.fit.get("combined")
+    write_result(res, tmp_path / "R")
+    assert (tmp_path / "R" / PREDICTION_COVARIANCE).is_file()
+    ev = evaluate(tmp_path / "R", held_out, "stated")
+    assert not ev.notes, ev.notes
+    direct = predict_positions(res, held_out.poses, sensors=held_out.sensors)
+    np.testing.assert_allclose(ev.errors["sigma"].to_numpy(), direct["sigma"].to_numpy(),
+                               rtol=1e-6)
+    # without the file (a folder written before it existed) it says why, as before
+    (tmp_path / "R" / PREDICTION_COVARIANCE).unlink()
+    assert "no prediction_covariance.csv" in evaluate(tmp_path / "R", held_out).notes[0]

@@ -304,12 +304,21 @@ def test_result_folder_model_matches_the_in_memory_result(tmp_path):
     assert m.variance_factor == pytest.approx(np.sqrt(r.fit["chi2"] / r.fit["dof"]))
 
 
-def test_result_folder_with_combined_parameters_is_refused(tmp_path):
+def test_result_folder_with_combined_parameters_predicts_with_them(tmp_path):
+    """j2.d absorbs the held j3.d: covariance.csv leaves it out, prediction_covariance.csv
+    keeps it, and the folder's model has the in-memory Result's full covariance; without
+    that file the folder is refused, not predicted wrongly."""
     from probcal.errors import CalibrationError
-    from probcal.results import write_result
-    r = calibrate(puma(30, 3e-4, 12))          # j2.d absorbs the held j3.d
+    from probcal.results import PREDICTION_COVARIANCE, write_result
+    r = calibrate(puma(30, 3e-4, 12))
     assert r.fit["combined"]
     write_result(r, tmp_path / "r")
+    model = pr.load_result_model(tmp_path / "r")
+    full = r.covariance_all
+    assert list(model.covariance.index) == list(full.index) and "j2.d" in full.index
+    np.testing.assert_allclose(model.covariance.to_numpy(), full.to_numpy(), rtol=1e-9,
+                               atol=1e-30)
+    (tmp_path / "r" / PREDICTION_COVARIANCE).unlink()
     with pytest.raises(CalibrationError, match="leaves out j2.d"):
         pr.load_result_model(tmp_path / "r")
 

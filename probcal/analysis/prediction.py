@@ -285,8 +285,9 @@ class ResultModel:
 
 
 def load_result_model(path, loaded: dict | None = None) -> ResultModel:
-    """Read a result folder for prediction: covariance.csv converted to SI by the kind of
-    each parameter (DH by the arm, frame x/y/z lengths, roll/pitch/yaw angles).
+    """Read a result folder for prediction: covariance.csv (prediction_covariance.csv when
+    some parameters are estimated only in combination with held ones) converted to SI by
+    the kind of each parameter (DH by the arm, frame x/y/z lengths, roll/pitch/yaw angles).
     ``loaded``: the folder as :func:`probcal.results.load_result` already read it."""
     from probcal.results import load_result
 
@@ -294,14 +295,19 @@ def load_result_model(path, loaded: dict | None = None) -> ResultModel:
     arm, frames = r["arm"], r["frames"]
     combined = (r.get("fit") or {}).get("combined") or []
     if combined:
-        raise CalibrationError(Path(path) / "covariance.csv",
-                               f"leaves out {', '.join(combined)} (estimated together with "
-                               f"held parameters): the prediction's covariance would be "
-                               f"wrong; predict from the in-memory Result")
-    if "covariance" not in r:
+        # covariance.csv leaves them out; prediction_covariance.csv (written since) has them
+        cov = r.get("prediction_covariance")
+        if cov is None or not set(combined) <= set(cov.index):
+            raise CalibrationError(Path(path) / "covariance.csv",
+                                   f"leaves out {', '.join(combined)} (estimated together "
+                                   f"with held parameters) and the folder has no "
+                                   f"prediction_covariance.csv with them: the prediction's "
+                                   f"covariance would be wrong; calibrate again to write it")
+    elif "covariance" not in r:
         raise CalibrationError(Path(path) / "covariance.csv", "missing: no covariance to "
                                                               "propagate")
-    cov = r["covariance"]
+    else:
+        cov = r["covariance"]
     kinds = dict(zip(arm.param_names, arm.param_kinds))
     u = arm.units
     scale = np.array([u.scale(kinds[n]) if n in kinds else

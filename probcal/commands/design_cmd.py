@@ -22,7 +22,7 @@ indices (larger is better; singular values s of the scaled identification Jacobi
   O5  1 / sum(1 / s_i^2)               Sun and Hollerbach 2008 (A-optimality)
 
 example:
-  probcal design --arm sarcos5 --candidates 2000 --poses 20 --index O1 --seed 1 --out poses.csv
+  probcal design --arm sarcos5 --candidates 2000 --poses 20 --index O1 --seed 1 --out configurations.csv
 """
 
 
