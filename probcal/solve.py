@@ -143,7 +143,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     optional (4n,) bool mask of DH parameters kept at their initial values (see identify).
     ``start_values``: a previous solution of the same graph (``Result.values``, e.g. with
     other noise) to start LM from; identifiability and the 'before' statistics are still
-    those at ``init``. Ignored unless it holds every variable of this graph."""
+    those at ``init``. Ignored unless it holds exactly the variables of this graph."""
     t0 = time.perf_counter()
     arm = init.arm
     ident = identify(meas, init, tol=tol, robust=robust, robust_k=robust_k,
