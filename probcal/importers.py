@@ -12,6 +12,8 @@ the dataset is written in the arm's units by :func:`probcal.dataset.write`.
 """
 from __future__ import annotations
 
+import csv
+
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -19,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from probcal.dataset import read_header
 from probcal.errors import DatasetError, ProbcalError
 from probcal.model.arm import Arm, joint_scales
 from probcal.units import LENGTH_TO_SI, ANGLE_TO_SI, UnitError, Units
@@ -106,6 +109,50 @@ def parse_quantity(text, kind: str, default_unit: str) -> float:
     return value * table[unit]
 
 
+def _read_wide_csv(path: Path) -> tuple[pd.DataFrame, list[int]]:
+    """The CSV (comma-separated, '.' decimals) and the file line of each data row. Header
+    names are stripped; empty or repeated names, rows with more fields than the header
+    (beyond empty trailing ones: a delimiter at the end of each line), and a file that
+    reads as one column (another separator) are one-line DatasetErrors."""
+    if not path.is_file():
+        raise DatasetError(path, "file not found")
+    header = read_header(path)                    # stripped, BOM skipped
+    for i, c in enumerate(header):
+        if not c:
+            raise DatasetError(path, f"column {i + 1} of the header has no name")
+    dup = sorted({c for c in header if header.count(c) > 1})
+    if dup:
+        raise DatasetError(path, f"repeated column names {', '.join(map(repr, dup))}")
+    if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
+        sep = next(s for s in ";\t|" if s in header[0])
+        raise DatasetError(path, f"reads as one column: the file seems separated by "
+                                 f"{sep!r}; write it comma-separated with '.' decimals")
+    lines, rows = [], []
+    with open(path, newline="", encoding="utf-8-sig") as f:
+        reader = csv.reader(f)
+        started = False
+        for row in reader:
+            if not row or not any(cell.strip() for cell in row):
+                continue
+            if not started:                       # the header
+                started = True
+                continue
+            if len(row) > len(header):
+                if any(cell.strip() for cell in row[len(header):]):
+                    raise DatasetError(path, f"line {reader.line_num}: {len(row)} fields, "
+                                             f"the header has {len(header)}")
+                row = row[:len(header)]
+            elif len(row) < len(header):
+                raise DatasetError(path, f"line {reader.line_num}: {len(row)} fields, the "
+                                         f"header has {len(header)}")
+            lines.append(reader.line_num)
+            rows.append([cell.strip() for cell in row])
+    if not rows:
+        raise DatasetError(path, "no data rows")
+    raw = pd.DataFrame(rows, columns=header).replace("", np.nan)
+    return raw, lines
+
+
 def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = None,
               tracker: str = "tracker", length_unit: str = "m", angle_unit: str = "rad",
               pose_column: str | None = None, marker_prefix: str = "p",
@@ -125,14 +172,10 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
         units = Units(length_unit, angle_unit)
     except UnitError as e:
         raise ProbcalError(None, str(e)) from None
-    try:
-        raw = pd.read_csv(path)
-    except FileNotFoundError:
-        raise DatasetError(path, "file not found") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
-        raise DatasetError(path, f"not a readable CSV ({' '.join(str(e).split())})") from None
-    if raw.empty:
-        raise DatasetError(path, "no data rows")
+    raw, lines = _read_wide_csv(path)
+
+    def line(row: int) -> str:
+        return f"line {lines[row]}"
     joint_map = dict(joint_map or {})
     unknown = [j for j in joint_map if j not in arm.joint_names]
     if unknown:
@@ -161,19 +204,19 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
                                                                 else [])
     missing = [c for c in dict.fromkeys(needed) if c not in raw.columns]
     if missing:
-        raise DatasetError(path, f"missing columns {', '.join(missing)} (the CSV has "
-                           f"{', '.join(map(str, raw.columns))})")
+        raise DatasetError(path, f"missing columns {', '.join(map(repr, missing))} (the CSV "
+                           f"has {', '.join(map(repr, map(str, raw.columns)))})")
 
     def numeric(col) -> np.ndarray:
         values = pd.to_numeric(raw[col], errors="coerce").to_numpy(dtype=float)
         bad = np.isnan(values) & raw[col].notna().to_numpy()
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise DatasetError(path, f"line {row + 2}, column {col!r}: {raw[col].iloc[row]!r} "
+            raise DatasetError(path, f"{line(row)}, column {col!r}: {raw[col].iloc[row]!r} "
                                f"is not a number")
         if np.isinf(values).any():
             row = int(np.flatnonzero(np.isinf(values))[0])
-            raise DatasetError(path, f"line {row + 2}, column {col!r}: not finite")
+            raise DatasetError(path, f"{line(row)}, column {col!r}: not finite")
         return values
 
     scale = joint_scales(arm, units)
@@ -191,7 +234,7 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
     if not keep_pose.all() and not skip_nan:
         row = int(np.flatnonzero(~keep_pose)[0])
         col = joint_cols[int(np.flatnonzero(np.isnan(q[row]))[0])]
-        raise DatasetError(path, f"line {row + 2}, column {col!r}: missing joint reading "
+        raise DatasetError(path, f"{line(row)}, column {col!r}: missing joint reading "
                            f"(use --skip-nan to drop such poses)")
     _check_limits(q, arm, joint_cols, units, path)
     blocks = []
@@ -204,7 +247,7 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
             norm = np.linalg.norm(quat, axis=1)
             bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1.0) > 1e-3))
             if bad.size:
-                raise DatasetError(path, f"line {bad[0] + 2}, marker {m.name!r}: the "
+                raise DatasetError(path, f"{line(bad[0])}, marker {m.name!r}: the "
                                    f"quaternion has norm {norm[bad[0]]:.6g}, not 1")
             quat = quat / norm[:, None]
             cols.update(qw=quat[:, 0], qx=quat[:, 1], qy=quat[:, 2], qz=quat[:, 3])
@@ -213,7 +256,7 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
         if not (ok | ~keep_pose).all() and not skip_nan:
             row = int(np.flatnonzero(~ok & keep_pose)[0])
             col = m.columns[int(np.flatnonzero(np.isnan(values[row]))[0])]
-            raise DatasetError(path, f"line {row + 2}, column {col!r}: missing marker "
+            raise DatasetError(path, f"{line(row)}, column {col!r}: missing marker "
                                f"coordinate (use --skip-nan to drop such markers)")
         block = pd.DataFrame({"pose": ids, **{j: q[:, i] for i, j in
                                               enumerate(arm.joint_names)}, **cols})
@@ -225,7 +268,9 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
     if out.empty:
         raise DatasetError(path, "no complete measurement left after dropping missing values")
     out = out.sort_values(["_row", "marker"], key=_marker_order(names), kind="stable")
-    return out.drop(columns="_row").reset_index(drop=True)
+    out = out.drop(columns="_row").reset_index(drop=True)
+    out.attrs["csv_rows"] = len(raw)              # what --skip-nan dropped: the difference
+    return out
 
 
 def _check_limits(q: np.ndarray, arm: Arm, joint_cols, units: Units, path) -> None:

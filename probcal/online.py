@@ -114,9 +114,12 @@ class _Online:
     # --- stream ----------------------------------------------------------------------
     def update(self, poses: pd.DataFrame) -> list[Step]:
         """Take one chunk (a ``poses`` table, SI). Returns the steps made: none while
-        warming up, one per buffered chunk when the warm-up completes, else one."""
+        warming up, one per buffered chunk when the warm-up completes, else one. A chunk
+        that is not a valid poses table (:meth:`check_chunk`) raises ProbcalError and is
+        not used: the estimator stays as it was."""
         if len(poses) == 0:
             return []
+        poses = self.check_chunk(poses)
         if self.ready_:
             steps = [self._step(poses)]
         else:
@@ -128,6 +131,45 @@ class _Online:
             self.ready_ = True
             steps = self._start(buffered)
         return steps
+
+    def check_chunk(self, poses: pd.DataFrame) -> pd.DataFrame:
+        """The chunk as the estimators need it: ``pose``, the template arm's joint columns
+        and ``x, y, z`` (``qw, qx, qy, qz`` if the template's poses have them), finite
+        numbers, readings within the arm's limits (as :func:`probcal.dataset.load`
+        checks them); ``tracker`` and ``marker`` default to ``poses`` (FORMAT.md). Raises
+        ProbcalError naming the chunk and what is wrong."""
+        from probcal.dataset import QUAT, beyond_limits, limits_text
+        arm = self.template.arm
+        where = f"chunk {len(self.steps_) + len(self._buffer) + 1}"
+        if not isinstance(poses, pd.DataFrame):
+            raise ProbcalError(None, f"{where}: a poses table (pandas DataFrame) is needed, "
+                                     f"got {type(poses).__name__}")
+        template = self.template.poses
+        quat = template is not None and all(c in template.columns for c in QUAT)
+        needed = ["pose", *arm.joint_names, "x", "y", "z", *(QUAT if quat else ())]
+        missing = [c for c in needed if c not in poses.columns]
+        if missing:
+            raise ProbcalError(None, f"{where}: missing columns {', '.join(missing)} (the arm's "
+                                     f"joints are {', '.join(arm.joint_names)})")
+        numeric = needed[1:]
+        values = poses[numeric].apply(pd.to_numeric, errors="coerce").to_numpy(float)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            i, j = map(int, np.argwhere(bad)[0])
+            raise ProbcalError(None, f"{where}: {numeric[j]} of pose "
+                                     f"{poses['pose'].iloc[i]!r} is "
+                                     f"{poses[numeric[j]].iloc[i]!r}, not a finite number")
+        hit = beyond_limits(values[:, :arm.n], arm)
+        if hit is not None:
+            i, j = hit
+            raise ProbcalError(None, f"{where}: pose {poses['pose'].iloc[i]!r}: "
+                                     f"{limits_text(arm, j, values[i, j], arm.units)}")
+        out = poses.copy()
+        out[numeric] = values
+        for c in ("tracker", "marker"):
+            if c not in out.columns:
+                out[c] = "poses"
+        return out
 
     def run(self, poses: pd.DataFrame, chunk: int = 10) -> "_Online":
         """Feed a whole stream in chunks of ``chunk`` poses, then :meth:`finish`."""
@@ -195,7 +237,15 @@ class _Online:
     def history(self) -> pd.DataFrame:
         """Estimate and std of every parameter after every update (long table: n_poses,
         name, estimate, std; SI)."""
+        self._check_ready()
         return pd.concat(self._history, ignore_index=True)
+
+    def _check_ready(self) -> None:
+        if not self.ready_:
+            n = sum(p["pose"].nunique() for p in self._buffer)
+            raise ProbcalError(self.template.path, f"still warming up: {n} of the "
+                                                   f"{self.warmup} poses streamed, no "
+                                                   f"estimate yet")
 
     def _state(self):
         """(free DH values per joint, trackers {name: 4x4}, markers {name: 4x4},
@@ -206,6 +256,7 @@ class _Online:
         """Current estimate: a parameters table (name, kind, estimate, std, identifiable;
         SI, named as :class:`probcal.solve.Result`'s) and the covariance of the
         parameters with a standard deviation."""
+        self._check_ready()
         free_vals, trackers, markers, cov_t = self._state()
         arm = self.init_.arm
         cal = arm.with_params(self.layout_.full_params(free_vals))

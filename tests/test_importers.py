@@ -125,9 +125,9 @@ def test_nan_marker_error(tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(), "missing columns j1, j2"),
+    (dict(), "missing columns 'j1', 'j2'"),
     (dict(joint_map={"j1": "a", "j9": "b"}), "'j9', not joints of arm 'two'"),
-    (dict(joint_map={"j1": "a", "j2": "b"}, markers=["m=x1,y1,zz"]), "missing columns zz"),
+    (dict(joint_map={"j1": "a", "j2": "b"}, markers=["m=x1,y1,zz"]), "missing columns 'zz'"),
     (dict(joint_map={"j1": "a", "j2": "b"}, markers=["m=x1,y1,z1", "m=x2,y2,z2"]),
      "duplicate marker names"),
     (dict(joint_map={"j1": "a", "j2": "b"}, pose_column="a"), "must hold integers"),
@@ -213,7 +213,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["import", "wide", str(TRAIN), "--arm", str(arm_yaml), "--out",
                  str(tmp_path / "d"), "--joint-map", "arm_1_joint=arm_one"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "missing columns arm_one" in err and "\n" not in err
+    assert "missing columns 'arm_one'" in err and "\n" not in err
 
 
 def test_readings_beyond_the_arms_limits_name_the_line(tmp_path):
@@ -231,3 +231,28 @@ def test_readings_beyond_the_arms_limits_name_the_line(tmp_path):
     with pytest.raises(DatasetError, match=r"line 4, column 'b': 50000 mm .* \[0, 40000\] mm"):
         read_wide(small_wide(tmp_path, b=[1.0, 2.0, 50.0e3]), arm.with_units(Units("mm", "rad")),
                   joint_map={"j1": "a", "j2": "b"}, length_unit="mm")
+
+
+@pytest.mark.parametrize("text, match", [
+    ("a,b,x1,y1,z1\n0.1,0.2,1,2,3,\n0.3,0.4,4,5,6,\n", None),          # trailing delimiter
+    ("a,b,x1,y1,z1\n0.1,0.2,1,2,3,9\n", "line 2: 6 fields, the header has 5"),
+    ("a,b,x1,x1,z1\n0.1,0.2,1,2,3\n", "repeated column names 'x1'"),
+    ("a;b;x1;y1;z1\n0,1;0,2;1;2;3\n", "seems separated by ';'"),
+    (" a , b ,x1,y1,z1\n0.1,0.2,1,2,3\n", None),                         # spaces in the header
+    ("a,b,x1,y1,z1\n0.1,0.2,1,2,3\n\n0.3,x,4,5,6\n", "line 4, column 'b': 'x' is not"),
+])
+def test_wide_csv_layouts(tmp_path, text, match):
+    """An outside audit's layouts: a delimiter at the end of every data row once shifted
+    every column by one (j1 read j2's values) and a repeated column read its first copy,
+    silently; now the first imports right, the second is an error. Other separators, short
+    or long rows say what is wrong, and line numbers count the file's own lines."""
+    csv = tmp_path / "w.csv"
+    csv.write_text(text)
+    if match is None:
+        p = read_wide(csv, small_arm(), joint_map={"j1": "a", "j2": "b"})
+        assert p["j1"].iloc[0] == pytest.approx(0.1) and p["x"].iloc[0] == pytest.approx(1.0)
+        assert p["z"].iloc[0] == pytest.approx(3.0)
+    else:
+        with pytest.raises(DatasetError, match=match) as e:
+            read_wide(csv, small_arm(), joint_map={"j1": "a", "j2": "b"})
+        assert "\n" not in str(e.value)

@@ -142,3 +142,40 @@ def test_process_noise_lets_the_ekf_follow_a_change():
     assert abs(static["estimate"] - new) > 10 * static["std"]       # averages old and new
     assert abs(drifting["estimate"] - new) < 3 * drifting["std"]    # follows the change
     assert drifting["std"] > static["std"]
+
+
+@pytest.mark.parametrize("method", ["isam2", "ekf"])
+def test_a_bad_chunk_is_refused_and_the_estimator_goes_on(stream, method):
+    """A chunk with a NaN, a missing joint, a string or a reading far beyond the limits
+    is a ProbcalError naming the chunk, the pose and the column, before anything uses it
+    (a NaN once made every later EKF estimate NaN and broke ISAM2 for good); the next
+    good chunks give the same answer as a stream without the bad ones. Before the
+    warm-up ends, estimate() says so."""
+    from probcal.online import ISAM2Calibrator
+    ds, _ = stream
+    cls = ISAM2Calibrator if method == "isam2" else EKFCalibrator
+    parts = chunks(ds.poses, 10)
+    online, clean = cls(ds), cls(ds)
+    with pytest.raises(ProbcalError, match="still warming up: 0 of the 30 poses"):
+        online.estimate()
+    for k, c in enumerate(parts):
+        if k in (1, 5):                                 # once warming up, once after
+            nan = c.copy()
+            nan.iloc[2, nan.columns.get_loc("x")] = np.nan
+            with pytest.raises(ProbcalError, match=r"chunk \d+: x of pose .* not a finite"):
+                online.update(nan)
+            with pytest.raises(ProbcalError, match="missing columns j3"):
+                online.update(c.drop(columns=["j3"]))
+            text = c.astype({"j2": object})
+            text.iloc[0, text.columns.get_loc("j2")] = "abc"
+            with pytest.raises(ProbcalError, match="j2 of pose .* 'abc', not a finite"):
+                online.update(text)
+            far = c.copy()
+            far.iloc[0, far.columns.get_loc("j2")] = 10.0         # rad, beyond the limits
+            with pytest.raises(ProbcalError, match="outside the limits of joint 'j2'"):
+                online.update(far)
+        online.update(c)
+        clean.update(c)
+    a, _ = online.finish().estimate()
+    b, _ = clean.finish().estimate()
+    np.testing.assert_allclose(a["estimate"], b["estimate"], rtol=0, atol=1e-12)

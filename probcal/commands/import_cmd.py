@@ -103,9 +103,13 @@ def run(args) -> int:
             if absent:
                 print(f"warning: {args.frames} has no {kind} {', '.join(map(repr, absent))} "
                       f"(it has {', '.join(map(repr, known)) or 'none'}); "
-                      f"{'it starts' if len(absent) == 1 else 'they start'} from identity",
+                      f"{'it starts' if len(absent) == 1 else 'they start'} from the "
+                      f"registration on the data alone",
                       file=sys.stderr)
+    dropped = p.attrs.get("csv_rows", 0) * len(markers) - len(p)
     print(f"wrote {args.out}: {p['pose'].nunique()} poses x {len(markers)} markers "
           f"({', '.join(markers)}), {len(p)} rows, tracker {args.tracker!r}, arm "
-          f"{arm.name!r} in {arm.units.length}/{arm.units.angle}")
+          f"{arm.name!r} in {arm.units.length}/{arm.units.angle}"
+          + (f"; --skip-nan dropped {dropped} marker readings of "
+             f"{p.attrs['csv_rows']} CSV rows" if dropped > 0 else ""))
     return 0

@@ -104,6 +104,7 @@ def fig_residual_histograms(data):
                 ax.legend(loc="upper right", fontsize=8, frameon=False)
             ax.set_title(f"{method} {kind}, {col}: RMS {rms:.3g} (n = {v.size})", fontsize=9)
             ax.set_xlabel("whitened residual", fontsize=8)
+            ax.set_ylabel("count", fontsize=8)
             ax.tick_params(labelsize=7)
     return fig
 
@@ -297,7 +298,8 @@ FIGURES = (
      "Distance between measured and predicted marker positions, per pose.",
      fig_position_errors),
     ("singular_values", "Singular values",
-     "Singular values of the column-scaled Jacobian of the estimated parameters.",
+     "Singular values of the column-scaled Jacobian of every estimated variable (the "
+     "parameters and the nuisance variables: frames, circles, latent wrenches).",
      fig_singular_values),
     ("correlation", "Correlation of the estimates",
      "Correlation matrix from covariance.csv; the line separates DH parameters from frame "

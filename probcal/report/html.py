@@ -105,6 +105,19 @@ def _verdict(p, noise: str = "the stated noise") -> tuple[str, str]:
     return f"residuals too small for {noise} (noise overestimated)", "bad"
 
 
+def _nees_verdict(p) -> tuple[str, str]:
+    """What a NEES test against the truth says: the estimation errors against the
+    reported covariance (not the residuals against the noise, as :func:`_verdict`)."""
+    if p is None or not np.isfinite(p):
+        return "not testable", "meta"
+    if 0.001 < p < 0.999:
+        return "errors consistent with the reported covariance", "good"
+    if p <= 0.001:
+        return "errors too large for the reported covariance (it is too small, or biased)", \
+            "bad"
+    return "errors too small for the reported covariance (it is too large)", "bad"
+
+
 def _noise_scale_text(fit) -> str:
     scale = fit.get("noise_scale")
     if not isinstance(scale, dict) or not scale:
@@ -217,8 +230,12 @@ def _fit_section(data, figures) -> str:
                      _num(after.get(m), ".4g"), _num(rb, ".3g"), _num(ra, ".3g")])
     out.append("<h3>Per method</h3>")
     out.append(_table(["method", "residual rows", "χ² before", "χ² after",
-                       "whitened RMS before", "whitened RMS after"], rows,
+                       "√(χ²/dof) before", "√(χ²/dof) after"], rows,
                       ["name", "", "", "", "", ""]))
+    out.append("<p class=\"meta\">dof: the method's rows less the dimensions of each "
+               "measurement's own latent variables (fit.yaml <code>dof_per_method</code>; "
+               "JMM's trial wrenches), so √(χ²/dof) is 1 for honest noise; the histograms' "
+               "RMS divides by the rows.</p>")
     b = fit.get("position_rms_before") or {}
     a = fit.get("position_rms_after") or {}
     if "open-loop" in a:
@@ -415,7 +432,7 @@ def _truth_section(data, figures) -> str:
     t = data.truth
     out = ['<section id="truth"><h2>Errors against truth (synthetic data)</h2>']
     if "nees" in t:
-        text, cls = _verdict(t["p_value"])
+        text, cls = _nees_verdict(t["p_value"])
         out.append(f"<p>{t['within_2sigma']} of {t['n']} estimated DH parameters lie within "
                    f"2σ of the truth (about 95 % expected). Normalized estimation error "
                    f"squared eᵀC⁻¹e = {t['nees']:.2f} on {t['dof']} parameters, "
