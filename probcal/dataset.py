@@ -576,14 +576,19 @@ def read_header(file: Path) -> list[str]:
     raise DatasetError(file, "file is empty")
 
 
-def _check_columns(kind: str, header: list[str], arm: Arm, file) -> tuple[bool, list[str]]:
-    """Validate a header; returns (has quaternions, extra columns in file order)."""
+def check_header_names(header: list[str], file) -> None:
+    """Every column of a CSV header named, and no name twice."""
     for i, c in enumerate(header):
         if not c:
             raise DatasetError(file, f"column {i + 1} has an empty name")
     dup = sorted({c for c in header if header.count(c) > 1})
     if dup:
         raise DatasetError(file, f"duplicate columns {', '.join(dup)}")
+
+
+def _check_columns(kind: str, header: list[str], arm: Arm, file) -> tuple[bool, list[str]]:
+    """Validate a header; returns (has quaternions, extra columns in file order)."""
+    check_header_names(header, file)
     present = set(header)
     quat = [c for c in QUAT if c in present]
     if quat and len(quat) != 4:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from probcal.dataset import read_header
+from probcal.dataset import check_header_names, read_header
 from probcal.errors import DatasetError, ProbcalError
 from probcal.model.arm import Arm, joint_scales
 from probcal.units import LENGTH_TO_SI, ANGLE_TO_SI, UnitError, Units
@@ -117,12 +117,7 @@ def _read_wide_csv(path: Path) -> tuple[pd.DataFrame, list[int]]:
     if not path.is_file():
         raise DatasetError(path, "file not found")
     header = read_header(path)                    # stripped, BOM skipped
-    for i, c in enumerate(header):
-        if not c:
-            raise DatasetError(path, f"column {i + 1} of the header has no name")
-    dup = sorted({c for c in header if header.count(c) > 1})
-    if dup:
-        raise DatasetError(path, f"repeated column names {', '.join(map(repr, dup))}")
+    check_header_names(header, path)
     if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
         sep = next(s for s in ";\t|" if s in header[0])
         raise DatasetError(path, f"reads as one column: the file seems separated by "

@@ -236,7 +236,7 @@ def test_readings_beyond_the_arms_limits_name_the_line(tmp_path):
 @pytest.mark.parametrize("text, match", [
     ("a,b,x1,y1,z1\n0.1,0.2,1,2,3,\n0.3,0.4,4,5,6,\n", None),          # trailing delimiter
     ("a,b,x1,y1,z1\n0.1,0.2,1,2,3,9\n", "line 2: 6 fields, the header has 5"),
-    ("a,b,x1,x1,z1\n0.1,0.2,1,2,3\n", "repeated column names 'x1'"),
+    ("a,b,x1,x1,z1\n0.1,0.2,1,2,3\n", "duplicate columns x1"),
     ("a;b;x1;y1;z1\n0,1;0,2;1;2;3\n", "seems separated by ';'"),
     (" a , b ,x1,y1,z1\n0.1,0.2,1,2,3\n", None),                         # spaces in the header
     ("a,b,x1,y1,z1\n0.1,0.2,1,2,3\n\n0.3,x,4,5,6\n", "line 4, column 'b': 'x' is not"),
