@@ -143,6 +143,8 @@ def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
     the factors re-estimated each round until they settle."""
     total: dict = {}
     done = 0
+    t0 = time.perf_counter()
+    iterations = result.fit["iterations"]
     for done in range(rounds + 1):
         fit = result.fit
         new = updated_scales(total, fit["chi2_measurements_after"],
@@ -152,9 +154,12 @@ def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
         total = new
         result = solve(scale_noise(meas, total), init, hold=hold, start_values=result.values,
                        **kwargs)
+        iterations += result.fit["iterations"]
     if total:
         result.fit["noise_scale"] = {m: float(k) for m, k in sorted(total.items())}
         result.fit["reweight_rounds"] = int(done)
+        result.fit["iterations"] = int(iterations)     # every round's, as the time counts
+        result.fit["seconds"]["reweighting"] = time.perf_counter() - t0
     return result
 
 

@@ -867,6 +867,10 @@ def load(path: str | Path) -> Dataset:
     tables = {k: _read_table(root / f"{k}.csv", k, arm)
               for k in MEASUREMENT_FILES if (root / f"{k}.csv").exists()}
     if not tables:
+        if (root / "parameters.csv").is_file():
+            raise DatasetError(root, "is a calibration result, not a dataset (it has "
+                                     "parameters.csv and no measurement file; give the "
+                                     "dataset it was calibrated from)")
         raise DatasetError(root, "no measurement file: need at least one of poses.csv, "
                                  "circles.csv, wrenches.csv")
     for k in ("poses", "circles"):

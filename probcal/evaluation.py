@@ -66,16 +66,19 @@ class Evaluation:
     def text(self, units: Units) -> str:
         lu, au = units.length, units.angle
         lines = [f"evaluation of {self.result} on {self.dataset}: {len(self.errors)} rows"]
-        head = f"  {'marker':<16} {'n':>5} {'RMSE':>10} {'max':>10} {'mean':>10}"
+
+        def length(v):                            # value and unit, right-aligned together
+            return f"{f'{v / units.length_scale:.4g} {lu}':>12}"
+
+        head = f"  {'marker':<16} {'n':>5} {'RMSE':>12} {'max':>12} {'mean':>12}"
         lines.append(head + (f" {'orient. RMSE':>13}" if any(
             "orientation_rmse" in s for s in self.summary.values()) else ""))
         for name, s in self.summary.items():
-            row = (f"  {name:<16} {s.get('n_position', 0):>5} "
-                   f"{s['position_rmse'] / units.length_scale:>7.4g} {lu:<2} "
-                   f"{s['position_max'] / units.length_scale:>7.4g} {lu:<2} "
-                   f"{s['position_mean'] / units.length_scale:>7.4g} {lu:<2}")
+            row = (f"  {name:<16} {s.get('n_position', 0):>5} {length(s['position_rmse'])} "
+                   f"{length(s['position_max'])} {length(s['position_mean'])}")
             if "orientation_rmse" in s:
-                row += f" {s['orientation_rmse'] / units.angle_scale:>9.4g} {au}"
+                orient = s["orientation_rmse"] / units.angle_scale
+                row += f" {f'{orient:.4g} {au}':>13}"
             lines.append(row)
         if self.coverage is not None:
             c = self.coverage

@@ -28,11 +28,13 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     lines = [f"probcal calibrate: {' + '.join(result.methods)}"
              f"{' (robust ' + fit['robust'] + ')' if fit.get('robust') else ''}"]
     width = max(len(m) for m in result.methods) if result.methods else 8
-    lines.append(f"  {'method':<{width}}  {'residual rows':>13}  {'whitened RMS before':>19}  "
-                 f"{'after':>7}")
+    rms = "robust whitened RMS before" if fit.get("robust") else "whitened RMS before"
+    w = len(rms)
+    lines.append(f"  {'method':<{width}}  {'residual rows':>13}  {rms:>{w}}  {'after':>7}")
     for m in result.methods:
         n = max(dof.get(m, rows.get(m, 0)), 1)
-        lines.append(f"  {m:<{width}}  {rows.get(m, 0):>13}  {np.sqrt(before.get(m, 0) / n):>19.3g}  "
+        lines.append(f"  {m:<{width}}  {rows.get(m, 0):>13}  "
+                     f"{np.sqrt(before.get(m, 0) / n):>{w}.3g}  "
                      f"{np.sqrt(after.get(m, 0) / n):>7.3g}")
     if fit.get("position_rms_after"):
         b = fit["position_rms_before"]["open-loop"]
@@ -68,8 +70,13 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     lines.append(f"  chi-square {fit['chi2']:.1f} on {fit['dof']} dof (p = {fit['p_value']:.3g}): "
                  f"{verdict}")
     secs = fit["seconds"]
-    lines.append(f"  {fit['iterations']} iterations, {secs['total']:.2f} s "
-                 f"(optimize {secs['optimize']:.2f} s, covariance {secs['covariance']:.2f} s)")
+    phases = f"optimize {secs['optimize']:.2f} s, covariance {secs['covariance']:.2f} s"
+    if "reweighting" in secs:
+        phases = (f"{fit.get('reweight_rounds')} reweighting rounds "
+                  f"{secs['reweighting']:.2f} s; the last: " + phases)
+    n_it = int(fit["iterations"])
+    lines.append(f"  {n_it} iteration{'' if n_it == 1 else 's'}, {secs['total']:.2f} s "
+                 f"({phases})")
     if out:
         lines.append(f"  result written to {out}")
     return "\n".join(lines)

@@ -185,3 +185,9 @@ def test_folds_without_cross_validation_is_refused(folders, capsys, extra):
                + extra) == 2
     one_line_error(capsys, "--folds has no effect here")
     assert not (folders / "Rf").exists()
+
+
+def test_a_result_given_as_the_dataset_says_so(folders, capsys):
+    assert run(["calibrate", str(folders / "R"), "--out", str(folders / "Rr")]) == 2
+    one_line_error(capsys, "is a calibration result, not a dataset")
+    assert not (folders / "Rr").exists()

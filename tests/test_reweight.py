@@ -100,3 +100,17 @@ def test_a_round_started_from_the_last_solution_reaches_the_cold_solution(unders
     assert ((b["std"] / a["std"])[est] - 1).abs().max() < 1e-4
     assert warm.fit["iterations"] < cold.fit["iterations"]
     assert warm.fit["chi2_measurements_before"] == cold.fit["chi2_measurements_before"]
+
+
+def test_iterations_and_time_count_every_reweighting_round(understated, capsys):
+    """fit.yaml iterations and the summary covered only the last round (an outside check
+    saw '1 iterations, 11.8 s (optimize 0.28 s)'); now every round's iterations are
+    counted and the rounds' time is its own phase."""
+    res = calibrate(load(understated / "D"))
+    rounds, secs = res.fit["reweight_rounds"], res.fit["seconds"]
+    assert rounds >= 1 and 0 < secs["reweighting"] < secs["total"]
+    plain = calibrate(load(understated / "D"), reweight=False)
+    assert res.fit["iterations"] > plain.fit["iterations"]
+    from probcal.summary import summary_text
+    text = summary_text(res)
+    assert f"{rounds} reweighting rounds" in text and "the last: optimize" in text

@@ -1,7 +1,7 @@
 # Sarcos Dextrous Arm, first 5 joints (the arm calibrated by Hollerbach, Giugovaz, Buehler
 # and Xu, IROS 1993): a RECONSTRUCTION, not the paper's Table 1 (see docs/arms.md).
 # source: reconstruction (the seed paper's Table 1 is unreadable in the available copy); see docs/arms.md
-# From probcal's FORMAT.md example: j1 alpha 90, j2 alpha -90 and theta_offset 135 deg.
+# From the example of the dataset format (docs/format.md): j1 alpha 90, j2 alpha -90 and theta_offset 135 deg.
 # Assumed: everything else (lengths 0.43 and 0.40 m, j4 offset, limits).
 # Joint layout assumed: j1, j2, j3 intersect at the shoulder; j3 turns about the upper arm
 # (d3); j4 is the elbow (bent 90 deg at q4 = 0); j5 turns about the forearm (d5).

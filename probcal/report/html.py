@@ -187,7 +187,8 @@ def _cards(data) -> str:
         sub = f"{_num(secs, '.2f')} s" if secs is not None else ""
         if fit.get("robust"):
             sub += f", robust {_e(fit['robust'])}"
-        cards.append(("optimizer", f"{fit['iterations']} iterations", sub))
+        n_it = int(fit["iterations"])
+        cards.append(("optimizer", f"{n_it} iteration{'' if n_it == 1 else 's'}", sub))
     if data.truth is not None and "nees" in data.truth:
         t = data.truth
         _, cls = _verdict(t["p_value"])
