@@ -191,3 +191,8 @@ def test_a_result_given_as_the_dataset_says_so(folders, capsys):
     assert run(["calibrate", str(folders / "R"), "--out", str(folders / "Rr")]) == 2
     one_line_error(capsys, "is a calibration result, not a dataset")
     assert not (folders / "Rr").exists()
+
+
+def test_evaluate_with_the_arguments_swapped_says_so(folders, capsys):
+    assert run(["evaluate", str(folders / "D"), str(folders / "R")]) == 2
+    one_line_error(capsys, "the order is probcal evaluate RESULT DATASET")

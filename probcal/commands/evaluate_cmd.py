@@ -30,6 +30,20 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+def _check_order(result, dataset) -> None:
+    """RESULT then DATASET: a result folder has parameters.csv, a dataset a measurement
+    file; given the other way round, say so rather than what each lacks."""
+    from pathlib import Path
+
+    from probcal.dataset import MEASUREMENT_FILES
+    from probcal.errors import ProbcalError
+    r, d = Path(result), Path(dataset)
+    r_is_dataset = any((r / f"{k}.csv").is_file() for k in MEASUREMENT_FILES)
+    if r_is_dataset and (d / "parameters.csv").is_file() and not (r / "parameters.csv").is_file():
+        raise ProbcalError(None, f"{result} is a dataset and {dataset} a calibration result: "
+                                 f"the order is probcal evaluate RESULT DATASET")
+
+
 def run(args) -> int:
     from probcal.dataset import check_output_file, load, write_csv_atomic
     from probcal.errors import ProbcalError
@@ -42,6 +56,7 @@ def run(args) -> int:
         if args.uncertainty == "none":
             raise ProbcalError(None, "--plot draws the predicted uncertainty: not with "
                                      "--uncertainty none")
+    _check_order(args.result, args.dataset)
     dataset = load(args.dataset)
     ev = evaluate(args.result, dataset, uncertainty=args.uncertainty)
     units = dataset.arm.units
