@@ -313,7 +313,7 @@ class _Dask:
 
 
 def _quiet_local_cluster(LocalCluster, n_workers: int):
-    """A LocalCluster of single-threaded worker processes that ignore Ctrl-C: the signal
+    """A quiet LocalCluster of single-threaded worker processes that ignore Ctrl-C: the signal
     goes to the whole process group, and workers that took it each printed a
     KeyboardInterrupt traceback while this process stopped them anyway. (A process
     started with SIGINT ignored keeps it ignored: Python installs its handler only over
@@ -324,9 +324,12 @@ def _quiet_local_cluster(LocalCluster, n_workers: int):
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         # dashboard_address ":0": any free port (the HTTP server starts anyway, and a
-        # taken default port 8787 would print a warning)
+        # taken default port 8787 would print a warning). Logs below CRITICAL are
+        # silenced: a task's failure reaches the summary as its row's error, and what
+        # else the workers log at ERROR is shutdown noise (a heartbeat to a scheduler
+        # that has just stopped, with a traceback, in about one run of four)
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                            dashboard_address=":0", silence_logs=logging.ERROR)
+                            dashboard_address=":0", silence_logs=logging.CRITICAL)
     finally:
         signal.signal(signal.SIGINT, old)
 
