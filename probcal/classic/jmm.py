@@ -132,10 +132,16 @@ def wrench_directions(W, wrench_sigma, method: str = "lsq") -> int:
     the wrenches have parts that reach no joint."""
     W = np.asarray(W, dtype=float)
     _, dW = difference_trials(np.zeros((1, W.shape[1])), W, method)
+    sw = _whitened_singular_values(dW, wrench_sigma, method)
+    return int(np.sum(sw >= noise_floor(dW.shape[1])))
+
+
+def _whitened_singular_values(dW, wrench_sigma, method: str) -> np.ndarray:
+    """Singular values of the wrench differences ``dW`` (6, m) in units of their noise
+    (a difference of two trials has sqrt(2) times a trial's)."""
     sig = np.asarray(wrench_sigma, dtype=float).reshape(6)
     noise = 1.0 if method == "lsq" else np.sqrt(2.0)
-    sw = np.linalg.svd(dW / (sig[:, None] * noise), compute_uv=False)
-    return int(np.sum(sw >= noise_floor(dW.shape[1])))
+    return np.linalg.svd(dW / (sig[:, None] * noise), compute_uv=False)
 
 
 def _cond(s, r):
@@ -177,10 +183,9 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
         raise CalibrationError(file, f"the wrenches span fewer than {r} independent directions "
                                f"(condition number {cond:.3g} > {max_cond:.3g}): the "
                                f"configuration is singular or the trials are not independent")
+    sw = None
     if wrench_sigma is not None:
-        sig = np.asarray(wrench_sigma, dtype=float).reshape(6)
-        noise = 1.0 if method == "lsq" else np.sqrt(2.0)
-        sw = np.linalg.svd(dW / (sig[:, None] * noise), compute_uv=False)
+        sw = _whitened_singular_values(dW, wrench_sigma, method)
         floor = noise_floor(m)
         if sw[r - 1] < floor:
             raise CalibrationError(
@@ -188,11 +193,10 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
                       f"value {sw[r - 1]:.3g} < noise floor {floor:.3g}; condition number "
                       f"{cond:.3g}): the configuration is singular or the applied torques too "
                       f"small")
-    n_r = r                                           # the seed's rank: min(n, 6)
-    if rank is None:
-        rank = r if wrench_sigma is None else max(r, min(int(np.sum(sw >= floor)), 6))
+    if rank is None:                                  # r: the seed's rank, min(n, 6)
+        rank = r if sw is None else int(np.sum(sw >= floor))
     rank = min(max(int(rank), r), 6, rank_needed)
-    if rank > n_r:
+    if rank > r:
         # least squares on the whitened directions above the noise:
         # dT = (J^T D) (D^-1 dW), D = diag(wrench_sigma)
         sig = np.ones(6) if wrench_sigma is None else \
@@ -203,10 +207,9 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
         # J^T = dT dW_r^+ with dW_r the rank-r truncation: eq. 8 / least squares for
         # n >= 6, eq. 12 for n < 6
         Jt = dT @ ((Vt[:r].T / s[:r]) @ U[:, :r].T)  # (n, 6)
-        rank = r
     J = Jt.T
     sJ = np.linalg.svd(J, compute_uv=False)
-    jcond = _cond(sJ, n_r)
+    jcond = _cond(sJ, r)
     if not jcond <= max_cond:
         raise CalibrationError(file, f"the measured Jacobian is singular (condition number "
                                f"{jcond:.3g} > {max_cond:.3g}): a singular configuration")
@@ -215,7 +218,7 @@ def jacobian_from_wrenches(T, W, *, method: str = "lsq", pairs=None, bias_trial:
     else:
         c = (T - Jt @ W).mean(axis=1)
     res = T - Jt @ W - c[:, None]
-    excess = float(s[n_r] / s[0]) if n_r < len(s) else 0.0
+    excess = float(s[r] / s[0]) if r < len(s) else 0.0
     return JacobianFit(J=J, c=c, residuals=res, method=method, n_differences=rank_needed,
                        wrench_singular_values=s, wrench_cond=cond, jacobian_cond=jcond,
                        excess_rank=excess, rank=rank)
