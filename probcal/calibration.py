@@ -27,6 +27,7 @@ from probcal.classic.jmm import wrench_directions
 from probcal.dataset import Dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
+from probcal.model.deflection import DOWN, Deflection, deflection_joints, undetermined_terms
 from probcal.problem import initial_values, measurements
 from probcal.reweight import scale_noise, scales_settled, updated_scales
 from probcal.solve import Result, identify, solve
@@ -61,7 +62,7 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
               robust_k: float | None = None, dh_prior_sigma=None,
               max_iterations: int = 100, hold=None, reidentify: bool = True,
               start: Result | None = None, reweight: bool = True,
-              wrench_span: bool = True) -> Result:
+              wrench_span: bool = True, deflection=None, gravity=None) -> Result:
     """Calibrated model, frames and covariance from ``dataset`` (see probcal.solve).
 
     ``dh_prior_sigma``: optional (length m, angle rad) manufacturing tolerances, a prior
@@ -77,6 +78,10 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     with it (:mod:`probcal.reweight`); consistent data are never reweighted.
     ``wrench_span``: JMM with fewer than 6 joints, the seed's model of the trial wrenches
     (they span the range of J_F; ``probcal.graph.Measurements.wrench_span``).
+    ``deflection``: names of revolute joints whose compliance and backlash under the
+    tool's weight are estimated with the open-loop poses (:mod:`probcal.model.deflection`;
+    the load point is the centroid of the starting marker offsets), ``gravity`` its
+    direction in frame 0 (default -z).
     """
     t0 = time.perf_counter()
     if robust_k is not None and not (np.isfinite(robust_k) and robust_k > 0):
@@ -93,6 +98,8 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         init = _initial_values(dataset, meas)
         if start is not None:
             init = _warm(init, start, dataset.arm, hold)
+    if deflection:
+        meas.deflection = _deflection_model(dataset, meas, init, deflection, gravity, start)
     prior = prior_vector(dataset.arm, dh_prior_sigma)
     kwargs = dict(nominal_frames={"trackers": dataset.frames.trackers,
                                   "markers": dataset.frames.markers,
@@ -110,6 +117,27 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         result.fit["wrench_span"] = span_note
     result.fit["seconds"]["total"] = time.perf_counter() - t0
     return result
+
+
+def _deflection_model(dataset, meas, init, joints, gravity, start):
+    """The Deflection of ``joints`` (names) at the load point of the starting markers, or
+    a CalibrationError naming a term the poses cannot determine."""
+    file = None if dataset.path is None else dataset.path / "poses.csv"
+    if not meas.pose_batches:
+        raise CalibrationError(dataset.path, "--deflection needs open-loop poses (poses.csv)")
+    idx = deflection_joints(dataset.arm, joints, file=dataset.path)
+    points = [init.markers[m][:3, 3] for _, m, b, _ in meas.pose_batches]
+    model = Deflection(joints=idx, load_point=np.mean(points, axis=0),
+                       gravity=DOWN if gravity is None else gravity)
+    q = np.vstack([b.q for _, _, b, _ in meas.pose_batches])
+    bad = undetermined_terms(model, init.arm, model.regressor(init.arm, q))
+    if bad:
+        raise CalibrationError(file, bad[0])
+    old = getattr(start, "deflection", None) if start is not None else None
+    if old is not None and old.joints == model.joints and \
+            np.allclose(old.gravity, model.gravity):
+        return old            # a warm start: the same load point, from its values
+    return model
 
 
 def _wrench_span(meas, wanted: bool) -> tuple[bool, str | None]:

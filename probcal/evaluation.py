@@ -187,7 +187,7 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
                + (f", calibrated with {', '.join(methods)}" if methods else ""))
         raise CalibrationError(poses_file, f"the result {result_path} has no frame for "
                                            f"{', '.join(missing)} ({has})")
-    errors = heldout_errors(arm, frames, dataset.poses)
+    errors = heldout_errors(arm, frames, dataset.poses, deflection=res.get("deflection"))
     summary = {"all": error_summary(errors)}
     if errors["marker"].nunique() > 1:
         for marker, g in errors.groupby("marker", sort=True):

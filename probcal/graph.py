@@ -7,6 +7,8 @@ Variables (GTSAM keys):
 - per CPA sweep s: ``c<s>`` circle (or line) frame in its tracker's frame (Pose3, z along
   the axis, origin at the centre), ``r<s>`` radius (vector 1), ``h<s>`` the sweep's joint
   readings (vector n, prior at the readings);
+- ``e0``: the joint deflection parameters (vector, probcal.model.deflection), when modelled;
+  they move the open-loop poses' joint angles only;
 - JMM: ``f0`` sensor2base (Pose3), ``g0`` constant torques c (vector n), ``k0`` the clamped
   readings (vector n, prior at the readings), ``w<c>`` per chunk of trials their true
   wrenches (vector 6 K, prior at the measured ones) or, for n < 6 under the seed's model,
@@ -58,6 +60,8 @@ class Measurements:
     group_markers: bool = True                            # point markers read at the same
                                                           # poses share their joint errors
     wrench_span: bool = True                              # JMM, n < 6: wrenches span range(J_F)
+    deflection: object = None                             # probcal.model.deflection.Deflection:
+                                                          # open-loop joint angles q + D(q) e
 
     @property
     def methods(self) -> list[str]:
@@ -190,6 +194,16 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
     groups, singles = _point_groups(meas) if meas.group_markers and np.any(jsig > 0) else \
         ([], list(meas.pose_batches))
     jsig_pose = jsig * meas.open_loop_joint_scale
+    e_key = None
+    if meas.deflection is not None and meas.pose_batches:
+        e_key = S("e", 0)
+        values.insert(e_key, np.asarray(meas.deflection.values, dtype=float).copy())
+        dims[e_key] = meas.deflection.size
+        nuisance.append((e_key, "deflection", "vector"))
+
+    def deflected(q):                  # the regressor at the starting geometry (module doc)
+        return None if e_key is None else (meas.deflection.regressor(init.arm, q), e_key)
+
     for tracker, marker, batch, ids in singles:
         tk = tracker_key(tracker)
         mk = marker_key(marker, batch)
@@ -197,7 +211,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
                         joint_sigma=jsig_pose)
         factors.append(FactorInfo("open-loop", f"{tracker}/{marker}", "pose", graph.size(),
                                   6 if batch.has_orientation else 3, list(ids)))
-        graph.add(make_pose_factor(layout, batch, dh_keys, tk, mk))
+        graph.add(make_pose_factor(layout, batch, dh_keys, tk, mk, deflection=deflected(batch.q)))
     for tracker, members, ids in groups:
         tk = tracker_key(tracker)
         mks = [marker_key(marker, batch) for marker, batch in members]
@@ -208,7 +222,8 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
         label = f"{tracker}/" + "+".join(m for m, _ in members)
         factors.append(FactorInfo("open-loop", label, "pose-group", graph.size(),
                                   3 * len(members), list(ids)))
-        graph.add(make_group_factor(layout, group, dh_keys, tk, mks))
+        graph.add(make_group_factor(layout, group, dh_keys, tk, mks,
+                                    deflection=deflected(group.q)))
 
     for s, (name, tracker, joint, points, q_home) in enumerate(meas.sweeps):
         tk = tracker_key(tracker)

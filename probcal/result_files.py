@@ -96,7 +96,9 @@ def _data_row(i: int) -> str:
     return f"data row {i + 1}"
 
 
-def read_parameters(file: Path, arm: Arm) -> pd.DataFrame:
+def read_parameters(file: Path, arm: Arm, extra=()) -> pd.DataFrame:
+    """parameters.csv, validated against ``arm`` (its DH parameters) and ``extra`` names
+    (deflection.yaml's parameters)."""
     df = _read_csv(file)
     _require_columns(df, PARAMETER_COLUMNS, file)
     names = df["name"]
@@ -106,14 +108,17 @@ def read_parameters(file: Path, arm: Arm) -> pd.DataFrame:
     dup = names[names.duplicated()]
     if len(dup):
         raise DatasetError(file, f"parameter {dup.iloc[0]} appears more than once")
-    dh = set(arm.param_names)
+    dh = set(arm.param_names) | set(extra)
     unknown = [n for n in names if n not in dh and not _FRAME_PARAMETER.fullmatch(n)]
+    if unknown and unknown[0].startswith("deflection."):
+        raise DatasetError(file, f"parameter {unknown[0]!r} is a joint deflection, and the "
+                                 f"folder's deflection.yaml does not model it")
     if unknown:
         raise DatasetError(file, f"unknown parameter {unknown[0]!r}: neither a DH parameter "
                                  f"of arm.yaml ({arm.name}) nor a frame parameter "
                                  f"(tracker.<name>.x ... yaw, marker.<name>.x ..., "
                                  f"ft_sensor.x ...)")
-    lacking = [n for n in arm.param_names if n not in set(names)]
+    lacking = [n for n in [*arm.param_names, *extra] if n not in set(names)]
     if lacking:
         raise DatasetError(file, f"has no row for {', '.join(lacking)} of arm.yaml")
     flag = df["identifiable"].str.lower()

@@ -10,6 +10,9 @@
 |                   | covariance.csv's layout over those parameters too (estimated only in
 |                   | combination with held ones), for propagating to predictions |
 | residuals.csv     | probcal extension: whitened residual of every measurement component |
+| deflection.yaml   | probcal extension, only with ``calibrate --deflection``: the joint
+|                   | deflection model and its estimates (probcal.model.deflection), which
+|                   | arm.yaml cannot hold; its parameters are rows of parameters.csv too |
 | fit.yaml          | probcal extension: chi-square test, per-method chi-square, held parameters
 |                   | and why, iterations, timings, methods, robust kernel; model selection and
 |                   | predictive_variance when asked for (docs/format.md) |
@@ -28,11 +31,14 @@ from probcal.analysis.ranges import ranges_in_units
 from probcal.dataset import (NOT_A_RESULT, Frames, atomic_folder, read_yaml,
                              write_csv_atomic, write_yaml_atomic)
 from probcal.errors import DatasetError
+from probcal.model.deflection import from_dict as deflection_from_dict
+from probcal.model.deflection import to_dict as deflection_dict
 from probcal.solve import Result
 from probcal.units import Units
 
 
 PREDICTION_COVARIANCE = "prediction_covariance.csv"
+DEFLECTION = "deflection.yaml"
 
 
 def _unit_scale(kinds, units: Units) -> np.ndarray:
@@ -97,6 +103,9 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
             full.index.name = ""
             write_csv_atomic(tmp / PREDICTION_COVARIANCE, full, index=True)
         write_csv_atomic(tmp / "residuals.csv", result.residuals)
+        if result.deflection is not None:
+            write_yaml_atomic(tmp / DEFLECTION, deflection_dict(result.deflection,
+                                                                result.arm, units))
         write_yaml_atomic(tmp / "fit.yaml", fit_summary(result, units))
     return path
 
@@ -118,7 +127,13 @@ def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
             raise DatasetError(path / f, "missing: not a probcal result folder")
     arm = rf.read_arm(path / "arm.yaml")
     out = {"arm": arm, "path": path}
-    out["parameters"] = rf.read_parameters(path / "parameters.csv", arm)
+    deflection = None
+    if (path / DEFLECTION).is_file():
+        deflection = deflection_from_dict(read_yaml(path / DEFLECTION), arm, path / DEFLECTION)
+        out["deflection"] = deflection
+    out["parameters"] = rf.read_parameters(path / "parameters.csv", arm,
+                                           extra=() if deflection is None
+                                           else deflection.names(arm))
     if (path / "covariance.csv").is_file():
         out["covariance"] = rf.read_covariance(path / "covariance.csv", out["parameters"])
     if (path / "residuals.csv").is_file():

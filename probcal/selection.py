@@ -217,7 +217,7 @@ def position_errors(result: Result, poses: pd.DataFrame, where: str = "poses") -
     from probcal.analysis.metrics import heldout_errors
     try:
         e = heldout_errors(result.arm, {"trackers": result.trackers, "markers": result.markers},
-                           poses)
+                           poses, deflection=result.deflection)
     except CalibrationError as err:
         raise CalibrationError(where, err.message) from None
     return e[["ex", "ey", "ez"]].to_numpy(float)
@@ -279,13 +279,15 @@ def _num(v) -> float | None:
 
 def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None = None,
                  folds: int = 5, rungs=RUNGS, tolerances=DEFAULT_TOLERANCES,
-                 **kwargs) -> Selection:
+                 flange_start: Result | None = None, **kwargs) -> Selection:
     """Fit every candidate on ``dataset`` and score it on poses it did not fit.
 
     ``validation``: a dataset of the same arm, trackers and markers (scored with the fits
     on all of ``dataset``); without it, ``folds``-fold cross-validation over the poses of
     ``dataset``. Other keyword arguments go to :func:`probcal.calibration.calibrate`.
     Needs poses.csv (the open-loop method): only marker positions are scored.
+    ``flange_start``: a flange fit of this dataset to start the flange rung from (its
+    held parameters; else the full fit is made first).
     """
     file = None if dataset.path is None else str(dataset.path)
     if dataset.poses is None:
@@ -310,14 +312,15 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
     order = sorted(cands, key=lambda c: c.rung in ("prior", "flange"))   # the full fit first
     full = Candidate("full")
     for cand in order:
-        if cand.rung in ("prior", "flange") and full not in fits:
+        needs_full = cand.rung == "prior" or (cand.rung == "flange" and flange_start is None)
+        if needs_full and full not in fits:
             fits[full] = fit_candidate(dataset, full, methods, **kwargs)
         if cand.rung == "prior" and vf == 1.0:
             s0 = variance_factor(fits[full])
             vf = s0 if np.isfinite(s0) and s0 > 1.0 else 1.0
         if cand in fits:
             continue
-        start = fits[full] if cand.rung == "flange" else None
+        start = (flange_start or fits[full]) if cand.rung == "flange" else None
         fits[cand] = fit_candidate(dataset, cand, methods, variance_factor=vf, start=start,
                                    **kwargs)
         if start is not None:               # "before" means the nominal arm, registered
@@ -565,4 +568,113 @@ def joint_sigma_text(info: dict) -> str:
         mark = "  <- chosen" if r["chosen"] else ""
         lines.append(f"  {r['joint_sigma']:>10.4g} {info['angle_unit']:<3}  "
                      f"{r['score_rmse']:>7.3f} {info['length_unit']}{tag}{mark}")
+    return "\n".join(lines)
+
+
+#: --deflection auto adds a joint only when it lowers the score by more than this share
+DEFLECTION_MIN_GAIN = 0.01
+
+
+def deflection_candidates(dataset: Dataset, methods=None, **kwargs) -> list[str]:
+    """Revolute joints whose compliance and backlash the training poses determine
+    (probcal.model.deflection.undetermined_terms at the nominal, frames from a plain
+    registration)."""
+    from probcal.model.deflection import Deflection, undetermined_terms
+    from probcal.problem import initial_values, measurements
+
+    if dataset.poses is None:
+        raise CalibrationError(dataset.path, "--deflection needs open-loop poses (poses.csv)")
+    meas = measurements(dataset, methods)
+    init = initial_values(dataset, meas)
+    arm = dataset.arm
+    load = np.mean([init.markers[m][:3, 3] for _, m, _, _ in meas.pose_batches], axis=0)
+    gravity = kwargs.get("gravity")
+    q = np.vstack([b.q for _, _, b, _ in meas.pose_batches])
+    out = []
+    for j, joint in enumerate(arm.joints):
+        if joint.type != "revolute":
+            continue
+        model = Deflection(joints=(j,), load_point=load,
+                           **({} if gravity is None else {"gravity": gravity}))
+        if not undetermined_terms(model, arm, model.regressor(arm, q)):
+            out.append(joint.name)
+    return out
+
+
+def select_deflection(dataset: Dataset, rung: Candidate, methods=None, *,
+                      validation: Dataset | None = None, folds: int = 5,
+                      variance_factor: float = 1.0, **kwargs) -> tuple[Result, dict]:
+    """Forward selection of the deflecting joints (``calibrate --deflection auto``).
+
+    From no deflection, each round fits ``rung`` with every determined joint not yet in
+    the model added (its compliance and backlash) and scores it as :func:`select_model`
+    does (validation, or K-fold cross-validation); the best joint is added when it lowers
+    the score by more than :data:`DEFLECTION_MIN_GAIN`, else the selection stops. Returns
+    the chosen fit and fit.yaml's ``deflection_selection`` mapping (lengths in the
+    dataset's units)."""
+    t0 = time.perf_counter()
+    units = dataset.arm.units
+    kwargs.pop("deflection", None)
+    pool = deflection_candidates(dataset, methods, **kwargs)
+
+    base = {}
+
+    def scored(joints):
+        sel = select_model(dataset, methods, validation=validation, folds=folds,
+                           rungs=(rung.rung,),
+                           tolerances=(rung.tolerance,) if rung.tolerance else
+                           DEFAULT_TOLERANCES[:1], flange_start=base.get("fit"),
+                           deflection=list(joints) or None, **kwargs)
+        return float(sel.table["score_rmse"].iloc[0]), sel.fits[sel.chosen]
+
+    chosen: list[str] = []
+    best_score, best_fit = scored(chosen)
+    if rung.rung == "flange":
+        base["fit"] = best_fit          # the flange rung's held set, for the next fits
+    rows = [{"joints": [], "score_rmse": _num(best_score / units.length_scale),
+             "added": True}]
+    while True:
+        trial = {}
+        for name in pool:
+            if name in chosen:
+                continue
+            try:
+                trial[name] = scored(chosen + [name])
+            except ProbcalError:
+                continue                      # this joint cannot be fitted: not a candidate
+            rows.append({"joints": chosen + [name],
+                         "score_rmse": _num(trial[name][0] / units.length_scale),
+                         "added": False})
+        finite = {n: v for n, v in trial.items() if np.isfinite(v[0])}
+        if not finite:
+            break
+        name = min(finite, key=lambda n: finite[n][0])
+        score, fit = finite[name]
+        if not score < best_score * (1.0 - DEFLECTION_MIN_GAIN):
+            break
+        chosen.append(name)
+        best_score, best_fit = score, fit
+        for r in rows:
+            if r["joints"] == chosen:
+                r["added"] = True
+    info = {"criterion": "validation" if validation is not None else "cross-validation",
+            "folds": None if validation is not None else folds, "rung": rung.rung,
+            "candidates": pool, "min_gain": DEFLECTION_MIN_GAIN,
+            "length_unit": units.length, "chosen": chosen, "steps": rows,
+            "seconds": time.perf_counter() - t0}
+    return best_fit, info
+
+
+def deflection_text(info: dict) -> str:
+    """The forward selection of :func:`select_deflection` as aligned lines."""
+    what = (f"{info['folds']}-fold cross-validation" if info["criterion"] ==
+            "cross-validation" else "validation")
+    lines = [f"joint deflection: {what}, model {info['rung']}, a joint added when the "
+             f"RMSE drops by more than {100 * info['min_gain']:g} %"]
+    width = max(len(", ".join(r["joints"]) or "none") for r in info["steps"])
+    for r in info["steps"]:
+        mark = "  <- added" if r["added"] and r["joints"] else ""
+        label = ", ".join(r["joints"]) or "none"
+        lines.append(f"  {label:<{width}}  {r['score_rmse']:>7.3f} {info['length_unit']}{mark}")
+    lines.append(f"  chosen: {', '.join(info['chosen']) or 'no deflection'}")
     return "\n".join(lines)

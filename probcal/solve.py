@@ -49,6 +49,8 @@ class Result:
     covariance_all: pd.DataFrame | None = None
     # the optimizer's solution, every variable (to start a solve of the same graph from)
     values: gtsam.Values | None = None
+    # the joint deflection model with its estimated parameters (probcal.model.deflection)
+    deflection: object = None
 
 
 def identify(meas: Measurements, init: InitialValues, *, tol: float = 1e-7, robust=None,
@@ -182,7 +184,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
                                      f"check the nominal model, units and sensors.yaml")
     est_keys = [k for k in problem.dh_keys if k is not None] + \
                [k for k, label, _ in problem.nuisance_keys
-                if label.startswith(("tracker.", "marker.")) or label == "ft_sensor"]
+                if label.startswith(("tracker.", "marker.")) or label in ("ft_sensor",
+                                                                          "deflection")]
     cov_tangent = marginal_covariance(problem, values, est_keys, file)
     t_cov = time.perf_counter()
 
@@ -193,7 +196,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     names, kinds, nominal, estimate, blocks = [], [], [], [], []
     nominal_frames = nominal_frames or {}
     trackers, markers, marker_is_pose = {}, {}, {}
-    sensor2base = None
+    sensor2base = deflection = None
     for k in est_keys:
         label = next((lab for kk, lab, _ in problem.nuisance_keys if kk == k), None)
         if label is None:                                       # a DH key
@@ -207,6 +210,17 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
             blocks.append(np.eye(len(cols)))
             continue
         kind = next(kd for kk, _, kd in problem.nuisance_keys if kk == k)
+        if label == "deflection":
+            model = meas.deflection
+            deflection = model.with_values(values.atVector(k))
+            for name, knd, v in zip(model.names(arm), model.kinds() * len(model.joints),
+                                    deflection.values):
+                names.append(name)
+                kinds.append(knd)
+                nominal.append(0.0)
+                estimate.append(float(v))
+            blocks.append(np.eye(model.size))
+            continue
         if kind == "pose3":
             T = values.atPose3(k).matrix()
             est = np.r_[T[:3, 3], matrix_to_rpy(T[:3, :3])]
@@ -277,8 +291,9 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     dh_prior_rows = int(ident.free.sum()) if dh_prior_sigma is not None else 0
     dof = m + reading_prior_rows + gauge_rows + dh_prior_rows - sum(problem.dims.values())
     chi2_total = float(optimizer.error() * 2.0)
-    rms_before = position_rms(meas, init.arm, init.trackers, init.markers)
-    rms_after = position_rms(meas, cal_arm, trackers, markers)
+    rms_before = position_rms(meas, init.arm, init.trackers, init.markers,
+                              deflection=meas.deflection)
+    rms_after = position_rms(meas, cal_arm, trackers, markers, deflection=deflection)
     fit = {
         "chi2": chi2_total,
         "dof": int(dof),
@@ -310,16 +325,19 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
                   parameters=parameters, covariance=covariance, residuals=residuals, fit=fit,
                   identifiability=ident, methods=meas.methods, torque_offset=torque_offset,
                   prior_dominated=prior_dominated, covariance_all=covariance_all,
-                  values=values)
+                  values=values, deflection=deflection)
 
 
-def position_rms(meas: Measurements, arm: Arm, trackers: dict, markers: dict) -> dict:
+def position_rms(meas: Measurements, arm: Arm, trackers: dict, markers: dict,
+                 deflection=None) -> dict:
     """RMS marker position error (m) per method: open loop against the poses; CPA against
-    nothing (its circles are free), so only open-loop batches are scored here."""
+    nothing (its circles are free), so only open-loop batches are scored here.
+    ``deflection``: the joint deflection model to apply to the readings, if any."""
     from probcal.model.kinematics import forward
     err2, count = 0.0, 0
     for tracker, marker, batch, _ in meas.pose_batches:
-        T = trackers[tracker] @ forward(arm, batch.q) @ markers[marker]
+        q = batch.q if deflection is None else deflection.link_angles(arm, batch.q)
+        T = trackers[tracker] @ forward(arm, q) @ markers[marker]
         err2 += float(np.sum((T[:, :3, 3] - batch.xyz) ** 2))
         count += len(batch.xyz)
     return {"open-loop": float(np.sqrt(err2 / count))} if count else {}

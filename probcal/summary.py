@@ -41,7 +41,8 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
         a = fit["position_rms_after"]["open-loop"]
         lines.append(f"  open-loop marker position RMS: {_fmt_len(b, units)} -> {_fmt_len(a, units)}")
     p = result.parameters
-    dh = p[~p["name"].str.startswith(("tracker.", "marker.", "ft_sensor."))]
+    dh = p[~p["name"].str.startswith(("tracker.", "marker.", "ft_sensor.", "deflection."))]
+    defl = p[p["name"].str.startswith("deflection.")]
     combined = set(fit.get("combined") or [])
     held = [n for n in dh.loc[~dh["identifiable"], "name"] if n not in combined]
     joint = [n for n in dh["name"] if n in combined]
@@ -49,11 +50,18 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
                  f" (not identifiable from this data), "
                  + (f"{len(joint)} estimated only in combination with held ones (no std of "
                     f"their own), " if joint else "")
-                 + f"{len(p) - len(dh)} frame parameters")
+                 + f"{len(p) - len(dh) - len(defl)} frame parameters"
+                 + (f", {len(defl)} joint deflection" if len(defl) else ""))
     if held:
         lines.append(f"  held: {', '.join(held)}")
     if joint:
         lines.append(f"  combined: {', '.join(joint)}")
+    for _, r in defl.iterrows():
+        name = r["name"][len("deflection."):]
+        scale = units.scale(r["kind"])
+        unit = (f"{units.angle}/{units.length}" if r["kind"] == "compliance" else units.angle)
+        lines.append(f"  deflection {name}: {r['estimate'] / scale:.4g} +/- "
+                     f"{r['std'] / scale:.2g} {unit}")
     if fit.get("wrench_span"):
         lines.append(f"  JMM wrench span {fit['wrench_span']}")
     if fit.get("noise_scale"):

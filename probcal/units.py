@@ -42,8 +42,10 @@ class Units:
         return ANGLE_TO_SI[self.angle]
 
     def scale(self, kind: str) -> float:
-        """Scale to SI of a quantity kind: 'length', 'angle' or 'none'."""
-        return {"length": self.length_scale, "angle": self.angle_scale, "none": 1.0}[kind]
+        """Scale to SI of a quantity kind: 'length', 'angle', 'compliance' (angle per
+        length: a joint's deflection per metre of moment arm) or 'none'."""
+        return {"length": self.length_scale, "angle": self.angle_scale,
+                "compliance": self.angle_scale / self.length_scale, "none": 1.0}[kind]
 
     def to_dict(self) -> dict:
         return {"length": self.length, "angle": self.angle}

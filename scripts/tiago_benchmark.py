@@ -15,12 +15,14 @@ the ``probcal`` command line in a work folder:
    (frames, offsets, full, prior with its tolerance chosen by cross-validation) and
    ``--model auto`` chosen by 5-fold cross-validation (the default) and by the validation
    session (``--validation``, with ``--predictive-cv``: the cross-validated factor of the
-   predicted covariance, whose folds are in that run's wall time). The confirmation
+   predicted covariance, whose folds are in that run's wall time), then with
+   ``--joint-sigma auto`` and with ``--deflection auto`` as well. The confirmation
    sessions are never given to probcal.
 
 Scoring is independent of probcal: plain numpy forward kinematics of the result folder's
 ``arm.yaml`` and ``frames.yaml`` (FORMAT.md: ``T = base2tracker(qualisys) A_1 ... A_n
-marker2last(p1)``) against point 1 (BL = x1, y1, z1) of the four CSV files as shipped:
+marker2last(p1)``; with ``--deflection``, the readings first moved by the folder's
+``deflection.yaml``, docs/deflection.md) against point 1 (BL = x1, y1, z1) of the four CSV files as shipped:
 the norm RMSE in mm, beside FIGAROH's (registration only, joint offsets, full parameters).
 Times: probcal's solve (fit.yaml ``seconds.with_selection``: the model selection, the
 joint-sigma search with ``--joint-sigma auto``, and the final fit; or ``seconds.total``
@@ -67,9 +69,10 @@ FIGAROH = {             # published norm RMSE of BL, mm (datasets/tiago/README.m
 }
 MUST = FIGAROH["FIGAROH full_params (31)"][1:]
 MODELS = ("frames", "offsets", "flange", "full", "prior", "auto", "auto-validation",
-          "auto-validation-js")
+          "auto-validation-js", "auto-validation-js-deflection")
 LABELS = {"auto": "auto (5-fold CV)", "auto-validation": "auto (--validation)",
-          "auto-validation-js": "auto (--validation, --joint-sigma auto)"}
+          "auto-validation-js": "auto (--validation, --joint-sigma auto)",
+          "auto-validation-js-deflection": "auto (... --deflection auto)"}
 
 
 # --- independent forward kinematics (plain numpy from the YAML numbers; FORMAT.md) ---
@@ -81,11 +84,59 @@ def _rpy(r, p, y):
     return Rz @ Ry @ Rx
 
 
+def _link(j, qj, L, A):
+    """DH (or Hayati) transform of one arm.yaml joint at reading qj (file units)."""
+    th, a, al = j["theta_offset"] * A, j["a"] * L, j["alpha"] * A
+    d = j.get("d", 0.0) * L
+    if j["type"] == "revolute":
+        th += qj * A
+    else:
+        d += qj * L
+    ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+    M = np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
+                  [0, sa, ca, d], [0, 0, 0, 1.0]])
+    if j.get("beta") is not None:                 # Hayati: Rz Tx Rx Ry, no d
+        b = j["beta"] * A
+        Ry = np.array([[np.cos(b), 0, np.sin(b), 0], [0, 1, 0, 0],
+                       [-np.sin(b), 0, np.cos(b), 0], [0, 0, 0, 1.0]])
+        M = M @ Ry
+    return M
+
+
+def _deflected(arm, deflection, q, L, A):
+    """Readings (file units) moved by deflection.yaml (docs/deflection.md): joint j's
+    angle + compliance m + backlash tanh(m / smoothing), m = z_{j-1} . ((p - o_{j-1}) x g)
+    with p the load point on the last frame and g gravity, in frame 0."""
+    Ld, Ad = ({"m": 1.0, "mm": 1e-3}[deflection["units"]["length"]],
+              {"rad": 1.0, "deg": np.pi / 180}[deflection["units"]["angle"]])
+    T, axes = np.eye(4), []
+    for j, qj in zip(arm["joints"], q):
+        axes.append((T[:3, 2].copy(), T[:3, 3].copy()))
+        T = T @ _link(j, qj, L, A)
+    p = T[:3, :3] @ (np.array(deflection["load_point"], float) * Ld) + T[:3, 3]
+    g = np.array(deflection["gravity"], float)
+    g = g / np.linalg.norm(g)
+    out = np.array(q, float)
+    for k, j in enumerate(arm["joints"]):
+        terms = deflection["joints"].get(j["name"])
+        if terms is None:
+            continue
+        z, o = axes[k]
+        m = float(z @ np.cross(p - o, g))
+        dq = terms["compliance"] * Ad / Ld * m + terms["backlash"] * Ad * np.tanh(
+            m / (deflection["smoothing"] * Ld))
+        out[k] += dq / A
+    return out
+
+
 def independent_p1(result: Path, csv: Path, tracker="qualisys", marker="p1") -> np.ndarray:
     """(N, 3) predicted minus measured point 1 (m) of a session CSV, from the result's
-    arm.yaml and frames.yaml only: T = base2tracker A_1 ... A_n marker2last."""
+    arm.yaml and frames.yaml only: T = base2tracker A_1 ... A_n marker2last (and, when the
+    folder has a deflection.yaml, the readings moved by it first)."""
     arm = yaml.safe_load((result / "arm.yaml").read_text())
     frames = yaml.safe_load((result / "frames.yaml").read_text())
+    defl_file = result / "deflection.yaml"
+    deflection = yaml.safe_load(defl_file.read_text()) if defl_file.is_file() else None
     L = {"m": 1.0, "mm": 1e-3}[arm["units"]["length"]]
     A = {"rad": 1.0, "deg": np.pi / 180}[arm["units"]["angle"]]
 
@@ -100,24 +151,14 @@ def independent_p1(result: Path, csv: Path, tracker="qualisys", marker="p1") -> 
     df = pd.read_csv(csv)
     out = []
     for _, row in df.iterrows():
+        # the CSV's joints are in SI (m, rad); arm.yaml's in its own units
+        q = np.array([float(row[j["name"]]) / (A if j["type"] == "revolute" else L)
+                      for j in arm["joints"]])
+        if deflection is not None:
+            q = _deflected(arm, deflection, q, L, A)
         T = base2tracker.copy()
-        for j in arm["joints"]:
-            qj = float(row[j["name"]])
-            th, a, al = j["theta_offset"] * A, j["a"] * L, j["alpha"] * A
-            d = j.get("d", 0.0) * L
-            if j["type"] == "revolute":
-                th += qj
-            else:
-                d += qj
-            ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
-            M = np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
-                          [0, sa, ca, d], [0, 0, 0, 1.0]])
-            if j.get("beta") is not None:                 # Hayati: Rz Tx Rx Ry, no d
-                b = j["beta"] * A
-                Ry = np.array([[np.cos(b), 0, np.sin(b), 0], [0, 1, 0, 0],
-                               [-np.sin(b), 0, np.cos(b), 0], [0, 0, 0, 1.0]])
-                M = M @ Ry
-            T = T @ M
+        for j, qj in zip(arm["joints"], q):
+            T = T @ _link(j, qj, L, A)
         p = (T @ marker2last)[:3, 3]
         out.append(p - row[["x1", "y1", "z1"]].to_numpy(float))
     return np.array(out)
@@ -155,13 +196,18 @@ def calibrate(work: Path, model: str) -> dict:
     args = ["calibrate", "tiago/train", "--out", out]
     if model.startswith("auto-validation"):
         args += ["--model", "auto", "--validation", "tiago/validation", "--predictive-cv"]
-        if model.endswith("-js"):
+        if "-js" in model:
             args += ["--joint-sigma", "auto"]
+        if model.endswith("-deflection"):
+            args += ["--deflection", "auto"]
     else:
         args += ["--model", model]
     stdout, wall = probcal(*args, cwd=work)
     fit = yaml.safe_load((work / out / "fit.yaml").read_text())
     label = fit.get("model", {}).get("label", model)
+    chosen = (fit.get("deflection_selection") or {}).get("chosen")
+    if chosen:
+        label += " + deflection " + ", ".join(j.replace("_joint", "") for j in chosen)
     return {"model": model, "label": label, "path": work / out, "wall": wall,
             "solve": float(fit["seconds"].get("with_selection", fit["seconds"]["total"])),
             "dh": _dh_estimated(work / out),
@@ -170,7 +216,7 @@ def calibrate(work: Path, model: str) -> dict:
 
 def _dh_estimated(result: Path) -> int:
     p = pd.read_csv(result / "parameters.csv")
-    frame = p["name"].str.startswith(("tracker.", "marker.", "ft_sensor."))
+    frame = p["name"].str.startswith(("tracker.", "marker.", "ft_sensor.", "deflection."))
     return int((~frame & p["identifiable"].astype(str).str.lower().eq("true")).sum())
 
 
@@ -295,29 +341,29 @@ def main(argv=None) -> int:
               f"the result's arm.yaml + frames.yaml; fitted on training only (markers "
               f"p1..p4, --position-sigma {args.position_sigma}"
               f"{', --joint-sigma ' + args.joint_sigma if args.joint_sigma else ''})")
-        head = (f"  {'model':<52} {'DH':>3} {'train':>6} {'valid.':>6} {'c-1403':>6} "
+        head = (f"  {'model':<58} {'DH':>3} {'train':>6} {'valid.':>6} {'c-1403':>6} "
                 f"{'c-1504':>6}   {'solve s':>7} {'wall s':>6}")
         print(head)
         for name, vals in FIGAROH.items():
-            print(f"  {name:<52} {'':>3} " + " ".join(f"{v:>6.2f}" for v in vals))
+            print(f"  {name:<58} {'':>3} " + " ".join(f"{v:>6.2f}" for v in vals))
         for r in runs:
             r["rmse"] = score(r["path"])
             label = r["label"] if r["model"] not in LABELS else \
                 f"{LABELS[r['model']]} -> {r['label']}"
             beats = all(v <= m + 5e-3 for v, m in zip(r["rmse"][1:], MUST))
-            print(f"  {label:<52} {r['dh']:>3} " + " ".join(f"{v:>6.2f}" for v in r["rmse"])
+            print(f"  {label:<58} {r['dh']:>3} " + " ".join(f"{v:>6.2f}" for v in r["rmse"])
                   + f"   {r['solve']:>7.2f} {r['wall']:>6.2f}"
                   + ("   <= FIGAROH full on all held-out" if beats else ""))
         print("\nper posture group, norm RMSE of p1 (mm): repeated / new / out of range "
               "(FIGAROH full_params: 2.34/2.84/5.31, 2.03/2.75/5.01, 1.91/2.64/3.77)")
-        print(f"  {'model':<52} {'validation':>17} {'confirm-1403':>17} {'confirm-1504':>17}")
+        print(f"  {'model':<58} {'validation':>17} {'confirm-1403':>17} {'confirm-1504':>17}")
         for r in runs:
             gs = group_scores(r["path"])
             cells = ["/".join(f"{gs[n][k]:.2f}" for k in ("repeated", "new", "out of range"))
                      for n in ("validation", "confirm-1403", "confirm-1504")]
             label = r["label"] if r["model"] not in LABELS else \
                 f"{LABELS[r['model']]} -> {r['label']}"
-            print(f"  {label:<52} " + " ".join(f"{c:>17}" for c in cells))
+            print(f"  {label:<58} " + " ".join(f"{c:>17}" for c in cells))
         print()
         print(session_repeatability())
         for r in runs:

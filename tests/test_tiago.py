@@ -5,8 +5,10 @@ folder's arm.yaml and frames.yaml (scripts/tiago_benchmark.py) on point 1 (BL).
 FIGAROH's published norm RMSE of BL (datasets/tiago/README.md), training / validation /
 confirmation 14:03 / confirmation 15:04, mm: registration only 3.37 / 4.87 / 4.58 / 4.22,
 joint offsets 2.88 / 4.23 / 4.09 / 3.83, full parameters 1.64 / 3.07 / 2.83 / 2.44.
-probcal's registration and joint-offset rungs reproduce the first two rows; the full
-model does not reach the third on held-out data (docs/tiago.md), so that is not asserted.
+probcal's registration and joint-offset rungs reproduce the first two rows; its rigid
+models do not reach the third on the 15:04 confirmation (docs/tiago.md); with the joint
+deflection model (``--deflection auto``, docs/deflection.md) every held-out session is
+below it.
 """
 from __future__ import annotations
 
@@ -128,6 +130,43 @@ def test_the_documented_user_path_with_the_joint_sigma_chosen_on_validation(work
     rmse = bench.score(res)
     assert rmse[1] <= FULL[1] and rmse[2] <= FULL[2], rmse
     assert rmse[3] < 2.6, rmse
+
+
+def test_the_user_path_with_joint_deflection_beats_figaroh_on_every_held_out_session(work):
+    """--deflection auto (docs/deflection.md), after the user path's choices, adds arm_6
+    alone on the validation session; point 1 scored by the independent FK with the
+    folder's deflection.yaml applied is then below FIGAROH's full model on validation and
+    both confirmation sessions (3.07 / 2.83 / 2.44 mm), which probcal never saw."""
+    res = calibrate(work, "train", "user-deflection", "--model", "auto", "--validation",
+                    work / "validation", "--joint-sigma", "auto", "--deflection", "auto")
+    fit = yaml.safe_load((res / "fit.yaml").read_text())
+    sel = fit["deflection_selection"]
+    assert sel["criterion"] == "validation" and sel["rung"] == "flange"
+    assert sel["chosen"] == ["arm_6_joint"]
+    assert "arm_1_joint" not in sel["candidates"]         # a vertical axis: no moment
+    d = yaml.safe_load((res / "deflection.yaml").read_text())
+    assert list(d["joints"]) == ["arm_6_joint"]
+    # the benchmark's own FK with deflection.yaml equals probcal's prediction
+    from probcal.analysis.metrics import heldout_errors
+    from probcal.dataset import load
+    from probcal.results import load_result
+    r = load_result(res)
+    p = load(work / "validation").poses
+    theirs = heldout_errors(r["arm"], r["frames"], p[p.marker == "p1"],
+                            deflection=r["deflection"])
+    mine = bench.independent_p1(res, bench.DATA / bench.SESSIONS["validation"][0])
+    assert np.allclose(mine, theirs[["ex", "ey", "ez"]].to_numpy(), atol=1e-9)
+    rmse = bench.score(res)
+    assert all(v < f - 0.15 for v, f in zip(rmse[1:], FULL[1:])), rmse
+    # the rigid part alone is not the calibrated model (the docs say so)
+    rigid = work / "user-deflection-rigid"
+    import shutil
+    shutil.copytree(res, rigid)
+    (rigid / "deflection.yaml").unlink()
+    assert bench.rmse_mm(bench.independent_p1(rigid, bench.DATA / bench.SESSIONS[
+        "validation"][0])) > rmse[1] + 1.0
+    assert fit["seconds"]["with_selection"] > sel["seconds"] + \
+        fit["joint_sigma_selection"]["seconds"]
 
 
 def test_auto_default_cross_validation(work, capsys):

@@ -109,15 +109,18 @@ def endpoint_psi(arm: Arm, poses: pd.DataFrame, sensors=None, length_unit: str =
     return (fit.rms_position / LENGTH_TO_SI[length_unit], psi_o / ANGLE_TO_SI[angle_unit])
 
 
-def heldout_errors(arm: Arm, frames, poses: pd.DataFrame) -> pd.DataFrame:
+def heldout_errors(arm: Arm, frames, poses: pd.DataFrame, deflection=None) -> pd.DataFrame:
     """Prediction errors of a model on measurements (SI), one row per poses row.
 
     ``frames``: a dataset.Frames, an OpenLoopResult, or a mapping with ``trackers``
     (name -> base2tracker) and ``markers`` (name -> marker2last). Columns: pose, tracker,
     marker, ex, ey, ez (predicted - measured, m, tracker frame), position_error (m), and
     when poses has quaternions orientation_error (rad, angle of ``R_meas^T R_pred``; NaN
-    on rows without one). Summarize with :func:`error_summary`.
+    on rows without one). Summarize with :func:`error_summary`. ``deflection``: a joint
+    deflection model (probcal.model.deflection) applied to the readings first.
     """
+    from probcal.model.deflection import corrected_poses
+    poses = corrected_poses(deflection, arm, poses)
     trackers, markers = frame_dicts(frames)
     data = pose_data(arm, poses)
     xyz, R = predict_poses(arm, trackers, markers, poses)

@@ -66,11 +66,24 @@ def _predict(arm, base2tracker, marker2last, q) -> np.ndarray:
     return T[:, :3, 3]
 
 
+def link_angles(result, q) -> tuple[np.ndarray, np.ndarray | None]:
+    """The joint angles of readings ``q`` under the result's deflection model (the
+    readings without one) and its regressor D (N, n, k) or None."""
+    model = getattr(result, "deflection", None)
+    q = np.asarray(q, dtype=float)
+    if model is None:
+        return q, None
+    D = model.regressor(result.arm, q)
+    return model.link_angles(result.arm, q, D), D
+
+
 def parameter_jacobian(result, q, tracker: str, marker: str, *, step: float = 1e-6):
     """Predicted positions (N, 3) and their Jacobian (N, 3, P) w.r.t. the estimated
-    parameters of ``result.covariance`` (in its order, SI). Parameters of other trackers
-    and markers get zero columns."""
-    q = np.asarray(q, dtype=float)
+    parameters of ``result.covariance`` (in its order, SI) at readings ``q``. Parameters of
+    other trackers and markers get zero columns; a deflection parameter moves the joint
+    angles along its regressor column (probcal.model.deflection)."""
+    q, D = link_angles(result, q)
+    deflection_names = [] if D is None else result.deflection.names(result.arm)
     if tracker not in result.trackers:
         raise CalibrationError(None, f"the result has no tracker {tracker!r} "
                                      f"(it has {', '.join(result.trackers)})")
@@ -83,7 +96,10 @@ def parameter_jacobian(result, q, tracker: str, marker: str, *, step: float = 1e
     index = {n: i for i, n in enumerate(arm.param_names)}
     J = np.zeros((len(q), 3, len(names)))
     for c, name in enumerate(names):
-        if name in index:
+        if name in deflection_names:
+            dq = D[:, :, deflection_names.index(name)] * step
+            d = _predict(arm, Tt, Tm, q + dq) - _predict(arm, Tt, Tm, q - dq)
+        elif name in index:
             i = index[name]
             hi, lo = arm.params.copy(), arm.params.copy()
             hi[i] += step
@@ -123,7 +139,7 @@ def _frame_parameter(name: str) -> tuple[str, str, str]:
 def noise_covariance(result, q, tracker: str, marker: str, position_sigma: float,
                      joint_sigma) -> np.ndarray:
     """(N, 3, 3) covariance of one new measurement: ``sigma_p^2 I + J_q S_q J_q^T``."""
-    q = np.asarray(q, dtype=float)
+    q, _ = link_angles(result, q)
     arm, Tt, Tm = result.arm, result.trackers[tracker], result.markers[marker]
     F = kin.frames(arm, q)
     T = F[:, -1]
@@ -276,6 +292,7 @@ class ResultModel:
     marker_is_pose: dict
     covariance: pd.DataFrame
     fit: dict
+    deflection: object = None      # probcal.model.deflection.Deflection, when modelled
 
     @property
     def variance_factor(self) -> float:
@@ -309,6 +326,9 @@ def load_result_model(path, loaded: dict | None = None) -> ResultModel:
     else:
         cov = r["covariance"]
     kinds = dict(zip(arm.param_names, arm.param_kinds))
+    deflection = r.get("deflection")
+    if deflection is not None:
+        kinds.update(zip(deflection.names(arm), deflection.kinds() * len(deflection.joints)))
     u = arm.units
     scale = np.array([u.scale(kinds[n]) if n in kinds else
                       (u.length_scale if n.rsplit(".", 1)[-1] in ("x", "y", "z")
@@ -316,4 +336,4 @@ def load_result_model(path, loaded: dict | None = None) -> ResultModel:
     cov = cov * np.outer(scale, scale)
     return ResultModel(arm=arm, trackers=dict(frames.trackers), markers=dict(frames.markers),
                        marker_is_pose={m: m not in frames.point_markers for m in frames.markers},
-                       covariance=cov, fit=r.get("fit") or {})
+                       covariance=cov, fit=r.get("fit") or {}, deflection=deflection)

@@ -1,6 +1,6 @@
 """probcal calibrate DATASET --out RESULT [--methods ...] [--robust huber|cauchy]
 [--model auto|frames|offsets|flange|full|prior] [--validation DATASET] [--folds K]
-[--predictive-cv]"""
+[--predictive-cv] [--joint-sigma SIGMA|auto] [--deflection JOINTS|auto]"""
 from __future__ import annotations
 
 from probcal.commands.args import positive_float, positive_int
@@ -53,6 +53,15 @@ def register(sub):
                         "the dataset's angle unit or with a unit: 0.1deg, 0.5mrad); auto "
                         "chooses it among 0.25, 0.5, 1, 2, 5 mrad and the stated one like "
                         "--model auto (with the full model)")
+    p.add_argument("--deflection", metavar="JOINTS|auto",
+                   help="estimate the compliance and backlash under the tool's weight of "
+                        "these revolute joints (comma-separated names) from the open-loop "
+                        "poses, written to deflection.yaml (docs/deflection.md); auto adds "
+                        "joints one at a time while the error on poses not fitted "
+                        "(--validation, or cross-validation) drops by more than 1 %%")
+    p.add_argument("--gravity", metavar="X,Y,Z",
+                   help="gravity's direction in the arm's frame 0 for --deflection "
+                        "(default 0,0,-1: frame 0's z up)")
     p.add_argument("--no-wrench-span", action="store_true",
                    help="JMM with fewer than 6 joints: do not assume that the trial wrenches "
                         "span the range of the Jacobian (the seed's pseudoinverse model); for "
@@ -84,11 +93,25 @@ def _tolerance(text, units):
     return length, angle
 
 
+def _gravity(text) -> tuple:
+    """``--gravity X,Y,Z`` -> a direction (3 finite numbers, not all zero)."""
+    parts = str(text).split(",")
+    try:
+        g = [float(v) for v in parts]
+    except ValueError:
+        g = []
+    if len(g) != 3 or not all(abs(v) < float("inf") for v in g) or not any(g):
+        raise ProbcalError(None, f"--gravity must be three numbers X,Y,Z (a direction in "
+                                 f"frame 0, not zero), got {text!r}")
+    return tuple(g)
+
+
 def _folds(args) -> int:
     """The number of folds, refusing ``--folds`` where nothing is cross-validated."""
     if args.folds is None:
         return 5
-    selecting = args.model in ("auto", "prior") or args.joint_sigma == "auto"
+    selecting = args.model in ("auto", "prior") or args.joint_sigma == "auto" or \
+        (args.deflection or "").strip() == "auto"
     if not args.predictive_cv and (args.validation is not None or not selecting):
         raise ProbcalError(None, "--folds has no effect here: it is the cross-validation of "
                                  "--model auto|prior or --joint-sigma auto without "
@@ -122,6 +145,21 @@ def run(args) -> int:
     kwargs = dict(robust=args.robust, robust_k=args.robust_k,
                   max_iterations=args.max_iterations, reweight=not args.no_reweight,
                   wrench_span=not args.no_wrench_span)
+    auto_deflection = args.deflection is not None and args.deflection.strip() == "auto"
+    if args.gravity is not None and args.deflection is None:
+        raise ProbcalError(None, "--gravity has no effect without --deflection")
+    if args.deflection is not None:
+        if auto_deflection and prior is not None and args.model == "full":
+            raise ProbcalError(None, "--deflection auto cannot score the absolute --prior of "
+                                     "--model full; use --model prior --prior LENGTH,ANGLE")
+        if not auto_deflection:
+            names = [n.strip() for n in args.deflection.split(",") if n.strip()]
+            if not names:
+                raise ProbcalError(None, "--deflection names no joint (comma-separated "
+                                         "joint names, or auto)")
+            kwargs["deflection"] = names
+        if args.gravity is not None:
+            kwargs["gravity"] = _gravity(args.gravity)
     sigma_info = None
     if args.joint_sigma == "auto":
         sigma, sigma_info = selection.select_joint_sigma(
@@ -149,7 +187,23 @@ def run(args) -> int:
             folds=args.folds,
             tolerances=[prior] if prior is not None else selection.DEFAULT_TOLERANCES,
             **kwargs)
-    if validation is not None and chosen is None:
+    deflection_info = None
+    if auto_deflection:
+        rung, vf = selection._candidate_of(result)
+        previous = result.fit
+        result, deflection_info = selection.select_deflection(
+            dataset, rung, methods, validation=validation, folds=args.folds,
+            variance_factor=vf, **kwargs)
+        for key in ("model", "model_selection"):
+            if key in previous:
+                result.fit[key] = previous[key]
+        result.fit["deflection_selection"] = deflection_info
+        seconds = result.fit["seconds"]
+        seconds["with_selection"] = previous["seconds"].get(
+            "with_selection", previous["seconds"]["total"]) + deflection_info["seconds"]
+        if result.deflection is not None:
+            kwargs["deflection"] = list(deflection_info["chosen"])
+    if validation is not None and (chosen is None or auto_deflection):
         result.fit["validation"] = selection.validation_score(result, validation)
     if args.joint_sigma is not None:
         result.fit["joint_sigma"] = (dataset.sensors.joints["sigma"]
@@ -168,6 +222,8 @@ def run(args) -> int:
             print(selection.joint_sigma_text(sigma_info))
         if chosen is not None:
             print(chosen.text(dataset.arm.units))
+        if deflection_info is not None:
+            print(selection.deflection_text(deflection_info))
         print(summary_text(result, out=args.out))
         print(selection.model_line(result, dataset.arm.units))
         if args.predictive_cv:

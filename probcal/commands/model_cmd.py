@@ -202,9 +202,9 @@ def _load_arm_and_frames(path: Path):
 
     if path.is_dir():
         r = load_result(path)
-        return r["arm"], r["frames"]
+        return r["arm"], r["frames"], r.get("deflection")
     try:
-        return Arm.from_dict(read_yaml(path)), Frames()
+        return Arm.from_dict(read_yaml(path)), Frames(), None
     except ValueError as e:
         raise DatasetError(path, str(e)) from None
 
@@ -218,7 +218,7 @@ def run_to_urdf(args) -> int:
     out = check_out(args.out, "--out", {"the input URDF": urdf, "RESULT": result})
     if result.is_dir() and result.resolve() in out.resolve().parents:
         raise ProbcalError(out, "--out is inside the RESULT folder; write the URDF elsewhere")
-    arm, frames = _load_arm_and_frames(result)
+    arm, frames, deflection = _load_arm_and_frames(result)
     units = arm.units
     model = read_urdf(urdf)
     base = args.base or model.root
@@ -250,4 +250,10 @@ def run_to_urdf(args) -> int:
         pose = format_pose(tip_from_last @ T, units,                 # a point: no rpy
                            position_only=name in frames.point_markers)
         print(f"marker {name}: in the {args.tip} link:  {pose}")
+    if deflection is not None:
+        joints = ", ".join(arm.joints[j].name for j in deflection.joints)
+        print(f"note: the result's joint deflection ({joints}; deflection.yaml) has no URDF "
+              f"form: this URDF is the rigid geometry fitted together with it, which "
+              f"predicts well only with the deflection applied to the joint readings "
+              f"(docs/deflection.md)")
     return 0

@@ -14,7 +14,7 @@ same poses, whitened jointly per pose (3M x 3M) because they share the joint err
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -46,8 +46,11 @@ class PoseBatch:
         return (6 if self.has_orientation else 3) * len(self.q)
 
 
-def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=True, F=None):
-    """Whitened residual (m,) and, if asked, Jacobians (m, 4n), (m, 6), (m, 3 or 6).
+def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=True, F=None,
+                   joint_jacobian=False):
+    """Whitened residual (m,) and, if asked, Jacobians (m, 4n), (m, 6), (m, 3 or 6), and
+    with ``joint_jacobian`` a fourth, (N, k, n): the whitened residual of each pose w.r.t.
+    its joint angles (for a model that moves them, probcal.model.deflection).
 
     The marker Jacobian is w.r.t. the marker point (3 columns) for a position-only batch
     and w.r.t. the marker Pose3 tangent ``[omega, v]`` (6 columns) otherwise. ``F``:
@@ -65,7 +68,8 @@ def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=T
     res_p = p0 @ Rtb.T + ttb - batch.xyz
     S = skew(p0)                                  # rows: w x p0 = w @ S, (N, K, 3) @ (N, 3, 3)
     eiv = bool(np.any(batch.joint_sigma > 0))
-    if eiv:
+    need_q = eiv or (jacobians and joint_jacobian)
+    if need_q:
         om_q, v0_q = kin.joint_twists(arm, q, F)
         dq_p = (om_q @ S + v0_q) @ Rtb.T                            # (N, n, 3)
     ori = batch.has_orientation
@@ -77,14 +81,14 @@ def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=T
         # body rate of R_pred for a spatial angular velocity w (frame 0): R_pred^T Rtb w
         B = np.swapaxes(R_pred, 1, 2) @ Rtb                          # (N, 3, 3)
         r = np.concatenate([res_p, res_o], axis=1)
-        if eiv:
+        if need_q:
             dq_o = np.einsum("nij,nkj->nki", Jri @ B, om_q)          # (N, n, 3)
             Jq = np.concatenate([dq_p, dq_o], axis=2)                # (N, n, 6)
         base_var = np.r_[np.full(3, batch.position_sigma ** 2),
                          np.full(3, batch.orientation_sigma ** 2)]
     else:
         r = res_p
-        if eiv:
+        if need_q:
             Jq = dq_p
         base_var = np.full(3, batch.position_sigma ** 2)
     if eiv:
@@ -117,26 +121,41 @@ def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=T
     if eiv:
         Ws = W * s[:, None, None]
         out = [Ws @ J_par, Ws @ J_trk, Ws @ J_mk]
+        J_q = Ws @ np.swapaxes(Jq, 1, 2) if joint_jacobian else None
     else:
         ws = (s[:, None] * w_diag)[:, :, None]
         out = [J_par * ws, J_trk * ws, J_mk * ws]
-    return rw.reshape(-1), [b.reshape(N * k, -1) for b in out]
+        J_q = np.swapaxes(Jq, 1, 2) * ws if joint_jacobian else None
+    blocks = [b.reshape(N * k, -1) for b in out]
+    if joint_jacobian:
+        blocks.append(J_q)
+    return rw.reshape(-1), blocks
 
 
 def make_pose_factor(layout: ParamLayout, batch: PoseBatch, dh_keys: list[int | None],
-                     tracker_key: int, marker_key: int) -> gtsam.CustomFactor:
-    """A CustomFactor holding the whole batch. ``dh_keys[j]`` is None for a fully held joint."""
+                     tracker_key: int, marker_key: int, deflection=None) -> gtsam.CustomFactor:
+    """A CustomFactor holding the whole batch. ``dh_keys[j]`` is None for a fully held joint.
+    ``deflection``: optional ``(D, key)``, the joint angles are ``q + D e`` with ``e`` the
+    vector variable ``key`` and ``D`` (N, n, k) its regressor (probcal.model.deflection)."""
     arm = layout.arm
     joints = [j for j, key in enumerate(dh_keys) if key is not None]
     keys = [dh_keys[j] for j in joints] + [tracker_key, marker_key]
     cols = [layout.free_columns(j) for j in joints]
     m = batch.dim
     marker_dim = 6 if batch.has_orientation else 3
+    dims = [len(c) for c in cols] + [6, marker_dim]
+    D = None
+    if deflection is not None:
+        D, e_key = deflection
+        keys.append(e_key)
+        dims.append(D.shape[2])
 
     # GTSAM asks for the same values more than once (LM: the error of a new estimate,
     # then its linearization; solve: the residual table, the error, Marginals): keep the
-    # last values' frames (they depend on the DH parameters only), residual and Jacobians.
-    last = {"params": None, "F": None, "stamp": None, "arm": None, "r": None, "blocks": None}
+    # last values' frames (they depend on the DH parameters and deflection only),
+    # residual and Jacobians.
+    last = {"params": None, "F": None, "stamp": None, "arm": None, "r": None, "blocks": None,
+            "batch": batch}
 
     def error(this, values, H):
         free = [None] * arm.n
@@ -149,21 +168,30 @@ def make_pose_factor(layout: ParamLayout, batch: PoseBatch, dh_keys: list[int | 
         else:
             Tm = np.eye(4)
             Tm[:3, 3] = values.atPoint3(marker_key)
-        stamp = (params.tobytes(), Ttb.tobytes(), Tm.tobytes())
+        e = values.atVector(keys[-1]) if D is not None else np.zeros(0)
+        geometry = params.tobytes() + e.tobytes()
+        stamp = (geometry, Ttb.tobytes(), Tm.tobytes())
         if stamp != last["stamp"]:
             cur = arm.with_params(params)
-            if stamp[0] != last["params"]:
-                last.update(params=stamp[0], F=kin.frames(cur, batch.q))
+            if geometry != last["params"]:
+                b = batch if D is None else replace(batch, q=batch.q + D @ e)
+                last.update(params=geometry, F=kin.frames(cur, b.q), batch=b)
             last.update(stamp=stamp, arm=cur, r=None, blocks=None)
+        b = last["batch"]
         if H is None:
             if last["r"] is None:
-                last["r"] = pose_residuals(last["arm"], batch, Ttb, Tm, jacobians=False,
+                last["r"] = pose_residuals(last["arm"], b, Ttb, Tm, jacobians=False,
                                            F=last["F"])
             return last["r"]
         if last["blocks"] is None:
-            r, (J_par, J_trk, J_mk) = pose_residuals(last["arm"], batch, Ttb, Tm, F=last["F"])
-            last.update(r=r, blocks=[J_par[:, c] for c in cols] + [J_trk, J_mk])
-        set_jacobians(H, last["blocks"], m, [len(c) for c in cols] + [6, marker_dim])
+            r, (J_par, J_trk, J_mk, *J_q) = pose_residuals(last["arm"], b, Ttb, Tm,
+                                                           F=last["F"],
+                                                           joint_jacobian=D is not None)
+            blocks = [J_par[:, c] for c in cols] + [J_trk, J_mk]
+            if D is not None:
+                blocks.append((J_q[0] @ D).reshape(m, -1))
+            last.update(r=r, blocks=blocks)
+        set_jacobians(H, last["blocks"], m, dims)
         return last["r"]
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)
@@ -199,9 +227,11 @@ class PointGroupBatch:
         return 3 * self.xyz.shape[0] * self.xyz.shape[1]
 
 
-def group_residuals(arm, batch: PointGroupBatch, base2tracker, points, jacobians=True, F=None):
+def group_residuals(arm, batch: PointGroupBatch, base2tracker, points, jacobians=True, F=None,
+                    joint_jacobian=False):
     """Whitened residual (N 3M,) (pose-major, then marker, then xyz) and, if asked, the
-    Jacobians (N 3M, 4n) params, (N 3M, 6) tracker and, per marker, (N 3M, 3) its point.
+    Jacobians (N 3M, 4n) params, (N 3M, 6) tracker and, per marker, (N 3M, 3) its point;
+    with ``joint_jacobian`` last (N, 3M, n), w.r.t. each pose's joint angles.
     ``points`` (M, 3): the markers' positions in the last frame."""
     q = batch.q
     N, M = batch.xyz.shape[:2]
@@ -214,10 +244,12 @@ def group_residuals(arm, batch: PointGroupBatch, base2tracker, points, jacobians
     r = (p0 @ Rtb.T + ttb - batch.xyz).reshape(N, 3 * M)
     S = skew(p0.reshape(-1, 3)).reshape(N, M, 3, 3)                  # w x p0 = w @ S
     var = np.full(3 * M, batch.position_sigma ** 2)
-    if np.any(batch.joint_sigma > 0):
+    eiv = bool(np.any(batch.joint_sigma > 0))
+    if eiv or (jacobians and joint_jacobian):
         om_q, v0_q = kin.joint_twists(arm, q, F)                      # (N, n, 3)
         Jq = (np.einsum("nks,nmsi->nkmi", om_q, S) + v0_q[:, :, None, :]) @ Rtb.T
         Jq = Jq.reshape(N, arm.n, 3 * M)
+    if eiv:
         cov = np.swapaxes(Jq * batch.joint_sigma[:, None] ** 2, 1, 2) @ Jq + np.diag(var)
         W = batch_whitener(cov)                                       # (N, 3M, 3M)
     else:
@@ -239,19 +271,29 @@ def group_residuals(arm, batch: PointGroupBatch, base2tracker, points, jacobians
         J_m = np.zeros((N, 3 * M, 3))
         J_m[:, 3 * m:3 * m + 3] = RtR
         out.append(Ws @ J_m)
-    return rw.reshape(-1), [b.reshape(N * 3 * M, -1) for b in out]
+    blocks = [b.reshape(N * 3 * M, -1) for b in out]
+    if joint_jacobian:
+        blocks.append(Ws @ np.swapaxes(Jq, 1, 2))
+    return rw.reshape(-1), blocks
 
 
 def make_group_factor(layout: ParamLayout, batch: PointGroupBatch, dh_keys: list[int | None],
-                      tracker_key: int, marker_keys: list[int]) -> gtsam.CustomFactor:
-    """A CustomFactor over a :class:`PointGroupBatch` (marker keys are Point3)."""
+                      tracker_key: int, marker_keys: list[int], deflection=None
+                      ) -> gtsam.CustomFactor:
+    """A CustomFactor over a :class:`PointGroupBatch` (marker keys are Point3).
+    ``deflection``: optional ``(D, key)`` as in :func:`make_pose_factor`."""
     arm = layout.arm
     joints = [j for j, key in enumerate(dh_keys) if key is not None]
     keys = [dh_keys[j] for j in joints] + [tracker_key, *marker_keys]
     cols = [layout.free_columns(j) for j in joints]
     m = batch.dim
     dims = [len(c) for c in cols] + [6] + [3] * len(marker_keys)
-    last = {"params": None, "F": None}
+    D = None
+    if deflection is not None:
+        D, e_key = deflection
+        keys.append(e_key)
+        dims.append(D.shape[2])
+    last = {"params": None, "F": None, "batch": batch}
 
     def error(this, values, H):
         free = [None] * arm.n
@@ -259,14 +301,23 @@ def make_group_factor(layout: ParamLayout, batch: PointGroupBatch, dh_keys: list
             free[j] = values.atVector(key)
         params = layout.full_params(free)
         cur = arm.with_params(params)
-        if params.tobytes() != last["params"]:
-            last.update(params=params.tobytes(), F=kin.frames(cur, batch.q))
+        e = values.atVector(keys[-1]) if D is not None else np.zeros(0)
+        geometry = params.tobytes() + e.tobytes()
+        if geometry != last["params"]:
+            b = batch if D is None else replace(batch, q=batch.q + D @ e)
+            last.update(params=geometry, F=kin.frames(cur, b.q), batch=b)
+        b = last["batch"]
         Ttb = values.atPose3(tracker_key).matrix()
         pts = np.array([values.atPoint3(k) for k in marker_keys])
         if H is None:
-            return group_residuals(cur, batch, Ttb, pts, jacobians=False, F=last["F"])
-        r, (J_par, J_trk, *J_mk) = group_residuals(cur, batch, Ttb, pts, F=last["F"])
-        set_jacobians(H, [J_par[:, c] for c in cols] + [J_trk, *J_mk], m, dims)
+            return group_residuals(cur, b, Ttb, pts, jacobians=False, F=last["F"])
+        r, blocks = group_residuals(cur, b, Ttb, pts, F=last["F"],
+                                    joint_jacobian=D is not None)
+        J_par, J_trk, *J_mk = blocks[:2 + len(marker_keys)]
+        out = [J_par[:, c] for c in cols] + [J_trk, *J_mk]
+        if D is not None:
+            out.append((blocks[-1] @ D).reshape(m, -1))
+        set_jacobians(H, out, m, dims)
         return r
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)

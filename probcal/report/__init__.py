@@ -111,12 +111,17 @@ def _parameter_table(res: dict, fit: dict) -> pd.DataFrame:
         if name in dh_kind:
             kinds.append(dh_kind[name])
             groups.append("dh")
+        elif name.startswith("deflection."):        # probcal.model.deflection
+            kinds.append("compliance" if name.endswith(".compliance") else "angle")
+            groups.append("deflection")
         else:
             kinds.append("length" if name.rsplit(".", 1)[-1] in ("x", "y", "z") else "angle")
             groups.append("frame")
     p.insert(1, "group", groups)
     p.insert(2, "kind", kinds)
-    p.insert(3, "unit", [units.length if k == "length" else units.angle for k in kinds])
+    p.insert(3, "unit", [units.length if k == "length" else
+                         f"{units.angle}/{units.length}" if k == "compliance" else units.angle
+                         for k in kinds])
     p["identifiable"] = p["identifiable"].astype(str).str.lower().isin(("true", "1"))
     p["change"] = _wrap(p["estimate"] - p["nominal"], kinds, units)
     combined = set(fit.get("combined", []) or [])
@@ -192,9 +197,11 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
 
     rows = []
     frames = res["frames"]
+    deflection = res.get("deflection")
     for tracker, marker, batch, ids in meas.pose_batches:
         T0 = init.trackers[tracker] @ forward(meas.arm, batch.q) @ init.markers[marker]
-        T1 = frames.trackers[tracker] @ forward(arm, batch.q) @ frames.markers[marker]
+        q = batch.q if deflection is None else deflection.link_angles(arm, batch.q)
+        T1 = frames.trackers[tracker] @ forward(arm, q) @ frames.markers[marker]
         rows.append(pd.DataFrame({
             "batch": f"{tracker}/{marker}", "pose": ids,
             "before": np.linalg.norm(T0[:, :3, 3] - batch.xyz, axis=1) / arm.units.length_scale,

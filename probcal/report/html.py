@@ -295,8 +295,10 @@ def _parameters_section(data, figures) -> str:
     for _, r in p.iterrows():
         if r["group"] != group:
             group = r["group"]
-            rows.append("Denavit-Hartenberg parameters" if group == "dh" else
-                        "Nuisance frames (trackers, markers, force/torque sensor)")
+            rows.append({"dh": "Denavit-Hartenberg parameters",
+                         "deflection": "Joint deflection under the tool's weight "
+                                       "(deflection.yaml)"}.get(
+                group, "Nuisance frames (trackers, markers, force/torque sensor)"))
             rcls.append("")
         row = [_e(r["name"]), _e(r["unit"]), _num(r["nominal"]), _num(r["estimate"]),
                _num(r["change"], ".4g"), _num(r["std"], ".3g"),

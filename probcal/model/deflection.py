@@ -1,0 +1,238 @@
+"""Joint deflection under the tool's weight: compliance and backlash (a non-geometric model).
+
+A joint reading is not the link's angle when the joint gives under load. For revolute
+joint j (1-based, axis z_{j-1} through o_{j-1}, frame 0 coordinates) the link angle is
+
+    q_link_j = q_j + c_j m_j(q) + b_j tanh(m_j(q) / s)
+
+- ``m_j(q) = z_{j-1} . ((p_load - o_{j-1}) x g)`` (m): the moment about the joint's axis
+  of a unit force along gravity ``g`` (a unit vector in frame 0) at the load point
+  ``p_load`` (fixed in the last frame n); the weight of the hand and tool is lumped there.
+  Positive when gravity turns the joint positively.
+- ``c_j`` (rad/m) is the joint's compliance: its deflection per metre of that moment arm
+  (the weight over the joint's stiffness);
+- ``b_j`` (rad) is half its backlash: gravity holds the joint against one end of its free
+  play or the other, by the sign of the moment; ``s`` (m, :data:`SMOOTHING`) smooths the
+  switch where the moment changes sign.
+
+Both enter the kinematics only through the joint readings and linearly: ``q_link = q +
+D(q) e`` with ``e`` the deflection parameters (per modelled joint: compliance, then
+backlash) and ``D`` (N, n, k) the regressor. The fit computes ``D`` once at the starting
+geometry (an error of millimetres in 100 mm moment arms changes a deflection by about one
+percent of itself); evaluation computes it at the calibrated arm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from probcal.model import kinematics as kin
+from probcal.model.arm import Arm
+from probcal.spatial import cross
+
+#: m: moment arm over which backlash switches sides (tanh); chosen once, not tuned
+SMOOTHING = 0.01
+TERMS = ("compliance", "backlash")
+#: default gravity in frame 0: -z (frame 0's z up, an arm standing on the floor)
+DOWN = (0.0, 0.0, -1.0)
+
+
+@dataclass(frozen=True)
+class Deflection:
+    """Which joints deflect, the load point and gravity, and the parameters (SI)."""
+
+    joints: tuple                              # joint indices (0-based), revolute
+    load_point: np.ndarray                     # (3,) in the last DH frame, m
+    gravity: np.ndarray = field(default_factory=lambda: np.array(DOWN))   # (3,) unit, frame 0
+    smoothing: float = SMOOTHING
+    values: np.ndarray | None = None           # (2 k,) [c_j, b_j] per joint; None = zeros
+
+    def __post_init__(self):
+        g = np.asarray(self.gravity, dtype=float)
+        object.__setattr__(self, "gravity", g / np.linalg.norm(g))
+        object.__setattr__(self, "load_point", np.asarray(self.load_point, dtype=float))
+        object.__setattr__(self, "joints", tuple(int(j) for j in self.joints))
+        v = np.zeros(self.size) if self.values is None else np.asarray(self.values, float)
+        if v.shape != (self.size,):
+            raise ValueError(f"deflection values must be ({self.size},), got {v.shape}")
+        object.__setattr__(self, "values", v)
+
+    @property
+    def size(self) -> int:
+        return len(TERMS) * len(self.joints)
+
+    def names(self, arm: Arm) -> list[str]:
+        """Parameter names, ``deflection.<joint>.compliance`` / ``.backlash``."""
+        return [f"deflection.{arm.joints[j].name}.{t}" for j in self.joints for t in TERMS]
+
+    @staticmethod
+    def kinds() -> tuple:
+        """Quantity kind per term (probcal.units): compliance is angle per length."""
+        return ("compliance", "angle")
+
+    def with_values(self, values) -> "Deflection":
+        return replace(self, values=np.asarray(values, dtype=float))
+
+    def regressor(self, arm: Arm, q) -> np.ndarray:
+        """D (N, n, k): d q_link / d e at readings ``q`` (N, n) for ``arm``'s geometry."""
+        m = moment_arms(arm, q, self.load_point, self.gravity)
+        N = m.shape[0]
+        D = np.zeros((N, arm.n, self.size))
+        for i, j in enumerate(self.joints):
+            D[:, j, 2 * i] = m[:, j]
+            D[:, j, 2 * i + 1] = np.tanh(m[:, j] / self.smoothing)
+        return D
+
+    def link_angles(self, arm: Arm, q, D: np.ndarray | None = None) -> np.ndarray:
+        """q_link (N, n) = q + D e (``D`` from :meth:`regressor` when not given)."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        D = self.regressor(arm, q) if D is None else D
+        return q + D @ self.values
+
+
+def moment_arms(arm: Arm, q, load_point, gravity) -> np.ndarray:
+    """(N, n) signed moment arms (m) of a unit force along ``gravity`` (frame 0) at
+    ``load_point`` (last frame) about each joint's axis; 0 for prismatic joints."""
+    F = kin.frames(arm, np.atleast_2d(np.asarray(q, dtype=float)))
+    T = F[:, -1]
+    p = T[:, :3, :3] @ np.asarray(load_point, dtype=float) + T[:, :3, 3]      # (N, 3)
+    z, o = F[:, :-1, :3, 2], F[:, :-1, :3, 3]                                  # (N, n, 3)
+    g = np.broadcast_to(np.asarray(gravity, dtype=float), o.shape)
+    m = np.sum(z * cross(p[:, None, :] - o, g), axis=-1)
+    return np.where(arm.revolute_mask, m, 0.0)
+
+
+#: a term is determined when its regressor column varies by this much over the poses:
+#: compliance m (std of the moment arm), backlash (std of the tanh, which is 1 when the
+#: moment's sign splits the poses in half)
+MIN_SPREAD = {"compliance": 0.005, "backlash": 0.1}
+
+
+def undetermined_terms(model: Deflection, arm: Arm, D: np.ndarray) -> list[str]:
+    """Messages for the terms the poses cannot determine (their regressor hardly varies:
+    then they only shift the joint offset)."""
+    out = []
+    cols = D.reshape(-1, arm.n, model.size)
+    for i, j in enumerate(model.joints):
+        for t, term in enumerate(TERMS):
+            spread = float(np.std(cols[:, j, 2 * i + t]))
+            if spread < MIN_SPREAD[term]:
+                what = (f"the load's moment arm about its axis varies by {1e3 * spread:.2g} mm"
+                        if term == "compliance" else
+                        "the load's moment about its axis hardly changes sign")
+                out.append(f"{arm.joints[j].name} {term}: not determined by these poses "
+                           f"({what}; needs {MIN_SPREAD[term] * (1e3 if term == 'compliance' else 1):g}"
+                           f"{' mm' if term == 'compliance' else ' std of tanh(m / s)'})")
+    return out
+
+
+def deflection_joints(arm: Arm, names, file=None) -> tuple:
+    """Joint indices for ``names`` (revolute joints of ``arm``), in chain order."""
+    from probcal.errors import CalibrationError
+    out = []
+    for name in names:
+        if name not in arm.joint_names:
+            raise CalibrationError(file, f"--deflection names {name!r}, not a joint of "
+                                         f"{arm.name} ({', '.join(arm.joint_names)})")
+        j = arm.joint_index(name)
+        if not arm.joints[j].type == "revolute":
+            raise CalibrationError(file, f"--deflection: {name} is {arm.joints[j].type}; "
+                                         f"only revolute joints deflect in this model")
+        out.append(j)
+    return tuple(sorted(set(out)))
+
+
+def corrected_poses(deflection, arm: Arm, poses):
+    """A poses table (FORMAT.md columns) with its joint readings replaced by the link
+    angles of ``deflection`` (the table itself when ``deflection`` is None)."""
+    if deflection is None:
+        return poses
+    out = poses.copy()
+    names = list(arm.joint_names)
+    out[names] = deflection.link_angles(arm, poses[names].to_numpy(float))
+    return out
+
+
+def to_dict(model: Deflection, arm: Arm, units) -> dict:
+    """deflection.yaml's mapping in ``units`` (probcal.units.Units; docs/format.md)."""
+    L, A = units.length_scale, units.angle_scale
+    joints = {}
+    for i, j in enumerate(model.joints):
+        c, b = model.values[2 * i:2 * i + 2]
+        joints[arm.joints[j].name] = {"compliance": float(c / (A / L)), "backlash": float(b / A)}
+    return {"units": units.to_dict(),
+            "model": "q_link = q + compliance * m + backlash * tanh(m / smoothing), m the "
+                     "moment arm of a unit force along gravity at load_point about the "
+                     "joint's axis",
+            "gravity": [float(v) for v in model.gravity],
+            "load_point": [float(v / L) for v in model.load_point],
+            "smoothing": float(model.smoothing / L),
+            "joints": joints}
+
+
+def from_dict(data, arm: Arm, file=None) -> Deflection:
+    """The Deflection of a deflection.yaml mapping (its ``units``), or a DatasetError
+    naming what is wrong."""
+    from probcal.errors import DatasetError
+    from probcal.units import Units, UnitError
+
+    def fail(msg):
+        raise DatasetError(file, msg)
+
+    if not isinstance(data, dict):
+        fail("must be a mapping with units, gravity, load_point, smoothing and joints")
+    missing = [k for k in ("units", "gravity", "load_point", "smoothing", "joints")
+               if k not in data]
+    if missing:
+        fail(f"has no {', '.join(missing)}")
+    try:
+        units = Units.from_dict(data["units"])
+    except UnitError as e:
+        fail(str(e))
+    L, A = units.length_scale, units.angle_scale
+
+    def vector(key, n):
+        v = data[key]
+        try:
+            x = np.asarray(v, dtype=float)
+        except (TypeError, ValueError):
+            x = None
+        if x is None or x.shape != (n,) or not np.all(np.isfinite(x)):
+            fail(f"{key} must be {n} finite numbers, got {v!r}")
+        return x
+
+    gravity = vector("gravity", 3)
+    if np.linalg.norm(gravity) == 0:
+        fail("gravity must not be zero")
+    load = vector("load_point", 3) * L
+    try:
+        smoothing = float(data["smoothing"])
+    except (TypeError, ValueError):
+        fail(f"smoothing must be a number, got {data['smoothing']!r}")
+    if not (np.isfinite(smoothing) and smoothing > 0):
+        fail(f"smoothing must be above 0, got {data['smoothing']!r}")
+    joints = data["joints"]
+    if not isinstance(joints, dict) or not joints:
+        fail("joints must map each deflecting joint to its compliance and backlash")
+    idx, values = [], {}
+    for name, terms in joints.items():
+        if name not in arm.joint_names:
+            fail(f"names joint {name!r}, not a joint of {arm.name}")
+        j = arm.joint_index(name)
+        if arm.joints[j].type != "revolute":
+            fail(f"{name} is {arm.joints[j].type}; only revolute joints deflect")
+        if not isinstance(terms, dict) or set(terms) != set(TERMS):
+            fail(f"{name} must have exactly compliance and backlash")
+        try:
+            c, b = float(terms["compliance"]), float(terms["backlash"])
+        except (TypeError, ValueError):
+            fail(f"{name}: compliance and backlash must be numbers")
+        if not (np.isfinite(c) and np.isfinite(b)):
+            fail(f"{name}: compliance and backlash must be finite")
+        idx.append(j)
+        values[j] = (c * A / L, b * A)
+    order = sorted(idx)
+    return Deflection(joints=tuple(order), load_point=load, gravity=gravity,
+                      smoothing=smoothing * L,
+                      values=np.concatenate([values[j] for j in order]))

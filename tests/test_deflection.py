@@ -1,0 +1,272 @@
+"""Joint deflection (compliance and backlash under the tool's weight): the moment arms
+against an independent computation, the factors' Jacobians against central differences,
+recovery of a simulated truth, the result folder round trip, and the command line."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from probcal.arms import resolve_arm
+from probcal.calibration import calibrate
+from probcal.cli import main
+from probcal.dataset import Dataset, Frames, default_sensors
+from probcal.errors import CalibrationError
+from probcal.factors.common import ParamLayout
+from probcal.factors.pose_tracker import (PointGroupBatch, PoseBatch, make_group_factor,
+                                          make_pose_factor)
+from probcal.model.deflection import (Deflection, from_dict, moment_arms, to_dict,
+                                      undetermined_terms)
+from probcal.spatial import make_transform, so3_exp
+from probcal.units import Units
+
+
+# --- an independent model: plain DH products, one pose at a time -------------------------
+def dh(theta, d, a, alpha):
+    ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
+    return np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
+                     [0, sa, ca, d], [0, 0, 0, 1.0]])
+
+
+def chain(arm, q):
+    """Frames 0..n of a plain-DH arm at one reading vector (revolute joints)."""
+    T = [np.eye(4)]
+    for jt, qj in zip(arm.joints, q):
+        T.append(T[-1] @ dh(jt.theta_offset + qj, jt.d, jt.a, jt.alpha))
+    return T
+
+
+def true_link_angles(arm, q, joints, c, b, load, g, s=0.01):
+    """q + c m + b tanh(m / s) with m = z_{j-1} . ((p - o_{j-1}) x g), one pose."""
+    T = chain(arm, q)
+    p = T[-1][:3, :3] @ load + T[-1][:3, 3]
+    out = np.array(q, float)
+    for j, cj, bj in zip(joints, c, b):
+        z, o = T[j][:3, 2], T[j][:3, 3]
+        m = z @ np.cross(p - o, g)
+        out[j] += cj * m + bj * np.tanh(m / s)
+    return out
+
+
+PUMA = resolve_arm("puma560")
+LOAD = np.array([0.02, -0.01, 0.12])
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def test_moment_arms_match_an_independent_computation():
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1.5, 1.5, size=(7, PUMA.n))
+    g = np.array([0.3, -0.2, -1.0])
+    g /= np.linalg.norm(g)
+    m = moment_arms(PUMA, q, LOAD, g)
+    for i in range(len(q)):
+        T = chain(PUMA, q[i])
+        p = T[-1][:3, :3] @ LOAD + T[-1][:3, 3]
+        for j in range(PUMA.n):
+            z, o = T[j][:3, 2], T[j][:3, 3]
+            assert m[i, j] == pytest.approx(z @ np.cross(p - o, g), abs=1e-12)
+    # the joint angles the model gives equal the independent ones
+    model = Deflection(joints=(1, 2), load_point=LOAD, gravity=g,
+                       values=[0.02, 0.003, -0.01, 0.002])
+    mine = model.link_angles(PUMA, q)
+    for i in range(len(q)):
+        ref = true_link_angles(PUMA, q[i], (1, 2), (0.02, -0.01), (0.003, 0.002), LOAD, g)
+        np.testing.assert_allclose(mine[i], ref, atol=1e-12)
+
+
+def test_a_prismatic_joint_has_no_moment():
+    from probcal.model.arm import Arm, Joint
+    arm = Arm("rp", [Joint("lift", type="prismatic", a=0.1, alpha=0.3),
+                     Joint("j2", a=0.3, alpha=0.2), Joint("j3", a=0.2)])
+    m = moment_arms(arm, np.random.default_rng(0).normal(size=(5, 3)), LOAD, DOWN)
+    assert np.all(m[:, 0] == 0) and np.any(m[:, 1] != 0)
+
+
+def _values(layout, keys, tracker, Ttb, markers, e):
+    v = gtsam.Values()
+    for j in range(layout.arm.n):
+        v.insert(keys[j], layout.arm.params[layout.free_columns(j)])
+    v.insert(tracker, gtsam.Pose3(Ttb))
+    for k, p in markers.items():
+        v.insert(k, p)
+    v.insert(gtsam.symbol("e", 0), e)
+    return v
+
+
+@pytest.mark.parametrize("kind", ["group", "single", "orientation"])
+def test_factor_jacobian_wrt_deflection_matches_central_differences(kind):
+    """The deflection block of the pose and group factors (exact joint readings, so the
+    whitening is constant) against central differences of the factor's error."""
+    rng = np.random.default_rng(11)
+    arm = PUMA
+    N = 5
+    q = rng.uniform(-1, 1, size=(N, arm.n))
+    layout = ParamLayout(arm, np.ones(arm.n_params, dtype=bool))
+    keys = [gtsam.symbol("d", j) for j in range(arm.n)]
+    tk, ek = gtsam.symbol("t", 0), gtsam.symbol("e", 0)
+    Ttb = make_transform(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    model = Deflection(joints=(1, 2, 4), load_point=LOAD)
+    D = model.regressor(arm, q)
+    e0 = np.array([0.03, 0.004, -0.02, 0.001, 0.05, -0.003])
+    if kind == "group":
+        mks = [gtsam.symbol("m", k) for k in range(3)]
+        pts = {k: 0.1 * rng.normal(size=3) for k in mks}
+        batch = PointGroupBatch(q, rng.normal(size=(N, 3, 3)), 1e-3, np.zeros(arm.n))
+        f = make_group_factor(layout, batch, keys, tk, mks, deflection=(D, ek))
+        markers = pts
+    else:
+        mk = gtsam.symbol("m", 0)
+        ori = kind == "orientation"
+        R = np.stack([so3_exp(rng.normal(size=3)) for _ in range(N)]) if ori else None
+        batch = PoseBatch(q, rng.normal(size=(N, 3)), R, 1e-3, 1e-3, np.zeros(arm.n))
+        f = make_pose_factor(layout, batch, keys, tk, mk, deflection=(D, ek))
+        markers = {mk: gtsam.Pose3(make_transform(so3_exp(rng.normal(size=3)),
+                                                  0.1 * rng.normal(size=3)))
+                   if ori else 0.1 * rng.normal(size=3)}
+    linear = f.linearize(_values(layout, keys, tk, Ttb, markers, e0))   # keep: A is a view
+    block = np.array(linear.getA()[:, -model.size:])
+    num = np.empty_like(block)
+    for k in range(model.size):
+        d = np.zeros(model.size)
+        d[k] = 1e-6
+        hi = f.unwhitenedError(_values(layout, keys, tk, Ttb, markers, e0 + d))
+        lo = f.unwhitenedError(_values(layout, keys, tk, Ttb, markers, e0 - d))
+        num[:, k] = (np.asarray(hi) - np.asarray(lo)) / 2e-6
+    np.testing.assert_allclose(block, num, atol=1e-5 * max(1.0, np.abs(num).max()))
+
+
+def simulated(rng, n_poses, c, b, sigma=5e-5, joints=(1, 2)):
+    """Three point markers on the puma560 read at random poses by a tracker; the link
+    angles are the readings deflected by (c, b) (the independent model above)."""
+    q = rng.uniform(np.radians([-150, -100, -120, -200, -90, -200]),
+                    np.radians([150, 100, 120, 200, 90, 200]), size=(n_poses, PUMA.n))
+    Ttb = make_transform(so3_exp([0.1, -0.2, 0.3]), [1.5, -0.4, 0.2])
+    pts = [np.array([0.05, 0.0, 0.1]), np.array([-0.04, 0.03, 0.13]),
+           np.array([0.01, -0.06, 0.11])]
+    load = np.mean(pts, axis=0)
+    rows = []
+    for i in range(n_poses):
+        ql = true_link_angles(PUMA, q[i], joints, c, b, load, DOWN)
+        Tn = chain(PUMA, ql)[-1]
+        for k, p in enumerate(pts):
+            x = (Ttb @ Tn @ np.r_[p, 1.0])[:3] + sigma * rng.normal(size=3)
+            rows.append({"pose": i, "tracker": "lt", "marker": f"m{k}",
+                         **dict(zip(PUMA.joint_names, q[i])), "x": x[0], "y": x[1],
+                         "z": x[2]})
+    sensors = default_sensors()
+    sensors.poses["position_sigma"] = sigma
+    sensors.joints["sigma"] = 1e-7
+    return Dataset(PUMA, Frames(), sensors, poses=pd.DataFrame(rows))
+
+
+C_TRUE, B_TRUE = (0.02, -0.012), (0.002, 0.0015)
+
+
+def test_simulated_compliance_and_backlash_are_recovered():
+    """Truth from the independent model: the estimates are within 4 sigma of it and the
+    fit is consistent with the stated noise; without the deflection model it is not."""
+    ds = simulated(np.random.default_rng(5), 60, C_TRUE, B_TRUE)
+    r = calibrate(ds, deflection=["j2", "j3"])
+    p = r.parameters.set_index("name")
+    truth = {"deflection.j2.compliance": C_TRUE[0], "deflection.j2.backlash": B_TRUE[0],
+             "deflection.j3.compliance": C_TRUE[1], "deflection.j3.backlash": B_TRUE[1]}
+    for name, v in truth.items():
+        assert p.loc[name, "identifiable"]
+        assert abs(p.loc[name, "estimate"] - v) < 4 * p.loc[name, "std"], name
+        assert p.loc[name, "std"] < 0.1 * abs(v), name
+    assert 1e-3 < r.fit["p_value"] < 0.999, r.fit["p_value"]
+    assert r.deflection.joints == (1, 2)
+    rigid = calibrate(ds)
+    assert rigid.fit["p_value"] < 1e-6
+    assert rigid.fit["position_rms_after"]["open-loop"] > \
+        5 * r.fit["position_rms_after"]["open-loop"]
+
+
+def test_result_folder_round_trip_and_evaluate(tmp_path):
+    """deflection.yaml and the parameters.csv rows are written in the result's units, read
+    back to the same model, and evaluate applies it: its errors on held-out poses of the
+    same truth are at the noise, and its predicted uncertainty counts the deflection."""
+    from probcal.dataset import write as write_dataset
+    from probcal.evaluation import evaluate
+    from probcal.results import load_result, write_result
+    rng = np.random.default_rng(8)
+    ds = simulated(rng, 50, C_TRUE, B_TRUE)
+    r = calibrate(ds, deflection=["j2", "j3"])
+    write_result(r, tmp_path / "R")
+    loaded = load_result(tmp_path / "R")
+    d = loaded["deflection"]
+    assert d.joints == r.deflection.joints
+    np.testing.assert_allclose(d.values, r.deflection.values, rtol=1e-12)
+    np.testing.assert_allclose(d.load_point, r.deflection.load_point, rtol=1e-12)
+    p = loaded["parameters"].set_index("name")
+    # compliance in the file's units (puma560: m, deg): deg per m
+    assert p.loc["deflection.j2.compliance", "estimate"] == pytest.approx(
+        np.degrees(r.deflection.values[0]), rel=1e-12)
+    held = simulated(np.random.default_rng(9), 30, C_TRUE, B_TRUE)
+    write_dataset(held, tmp_path / "D")
+    ev = evaluate(tmp_path / "R", _load(tmp_path / "D"), uncertainty="stated")
+    assert ev.summary["all"]["position_rmse"] < 2.5 * 5e-5 * np.sqrt(3)
+    assert 0.55 < ev.coverage["mahalanobis"][1] < 0.85
+    # without deflection.yaml the folder is a rigid model and much worse
+    (tmp_path / "R" / "deflection.yaml").unlink()
+    with pytest.raises(Exception, match="deflection"):
+        load_result(tmp_path / "R")
+
+
+def _load(path):
+    from probcal.dataset import load
+    return load(path)
+
+
+def test_deflection_yaml_round_trip_in_other_units_and_its_errors():
+    model = Deflection(joints=(1, 2), load_point=LOAD, values=[0.02, 0.003, -0.01, 0.002])
+    for units in (Units("mm", "deg"), Units("m", "rad")):
+        back = from_dict(to_dict(model, PUMA, units), PUMA)
+        np.testing.assert_allclose(back.values, model.values, rtol=1e-12)
+        np.testing.assert_allclose(back.load_point, model.load_point, rtol=1e-12)
+        assert back.smoothing == pytest.approx(model.smoothing)
+    good = to_dict(model, PUMA, Units("mm", "deg"))
+    bad_cases = [({"joints": {"j9": {"compliance": 0, "backlash": 0}}}, "j9"),
+                 ({"gravity": [0, 0, 0]}, "gravity"),
+                 ({"smoothing": -1}, "smoothing"),
+                 ({"load_point": [1, 2]}, "load_point"),
+                 ({"joints": {"j2": {"compliance": "x", "backlash": 0}}}, "numbers")]
+    from probcal.errors import DatasetError
+    for change, word in bad_cases:
+        with pytest.raises(DatasetError, match=word):
+            from_dict({**good, **change}, PUMA, "deflection.yaml")
+
+
+def test_a_term_the_poses_cannot_determine_is_refused():
+    """j1's axis is vertical: the weight never has a moment about it."""
+    ds = simulated(np.random.default_rng(2), 20, C_TRUE, B_TRUE)
+    q = ds.poses.drop_duplicates("pose")[PUMA.joint_names].to_numpy(float)
+    model = Deflection(joints=(0,), load_point=LOAD)
+    assert len(undetermined_terms(model, PUMA, model.regressor(PUMA, q))) == 2
+    with pytest.raises(CalibrationError, match="j1 compliance: not determined"):
+        calibrate(ds, deflection=["j1"])
+
+
+def test_command_line(tmp_path, capsys):
+    from probcal.dataset import write as write_dataset
+    ds = simulated(np.random.default_rng(4), 40, C_TRUE, B_TRUE)
+    write_dataset(ds, tmp_path / "D")
+    out = tmp_path / "R"
+    assert main(["calibrate", str(tmp_path / "D"), "--out", str(out),
+                 "--deflection", "j2,j3"]) == 0
+    text = capsys.readouterr().out
+    assert "deflection j2.compliance:" in text and "4 joint deflection" in text
+    d = yaml.safe_load((out / "deflection.yaml").read_text())
+    assert set(d["joints"]) == {"j2", "j3"}
+    for args, msg in [(["--deflection", "j9"], "'j9', not a joint"),
+                      (["--deflection", "j1"], "j1 compliance: not determined"),
+                      (["--deflection", "j2", "--gravity", "0,0,0"], "--gravity must be"),
+                      (["--gravity", "0,0,-1"], "--gravity has no effect"),
+                      (["--deflection", " , "], "names no joint")]:
+        assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "X"),
+                     *args]) != 0
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, err
+        assert not (tmp_path / "X").exists()
