@@ -110,8 +110,12 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     result = solve(meas, init, hold=hold, **kwargs)
     if reidentify and meas.methods == ["open-loop"]:
         result = _reidentify(meas, init, result, hold, kwargs)
+    before = {k: result.fit[k] for k in ("chi2_measurements_before", "position_rms_before")}
+    if meas.deflection is not None:
+        meas, init, result = _deflection_at_estimate(meas, init, result, kwargs)
     if reweight and len(meas.methods) > 1:
         result = _reweighted(meas, init, result, hold, kwargs)
+    result.fit.update(before)                   # "before": at the start, whatever followed
     result.fit["joint_ranges"] = joint_ranges(dataset, meas.methods)
     if span_note:
         result.fit["wrench_span"] = span_note
@@ -124,7 +128,10 @@ def _deflection_model(dataset, meas, init, joints, gravity, start):
     a CalibrationError naming a term the poses cannot determine."""
     file = None if dataset.path is None else dataset.path / "poses.csv"
     if not meas.pose_batches:
-        raise CalibrationError(dataset.path, "--deflection needs open-loop poses (poses.csv)")
+        raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
+                                             "open-loop poses: it needs the open-loop method"
+                               + (" (--methods leaves it out)" if dataset.poses is not None
+                                  else " (poses.csv)"))
     idx = deflection_joints(dataset.arm, joints, file=dataset.path)
     points = [init.markers[m][:3, 3] for _, m, b, _ in meas.pose_batches]
     model = Deflection(joints=idx, load_point=np.mean(points, axis=0),
@@ -138,6 +145,43 @@ def _deflection_model(dataset, meas, init, joints, gravity, start):
             np.allclose(old.gravity, model.gravity):
         return old            # a warm start: the same load point, from its values
     return model
+
+
+#: m: the deflection's load point is moved to the estimated markers' centroid and the fit
+#: repeated until it moves less than this (at most DEFLECTION_ROUNDS more solves)
+DEFLECTION_LOAD_TOL = 1e-4
+DEFLECTION_ROUNDS = 3
+
+
+def _deflection_at_estimate(meas, init, result, kwargs):
+    """Solve again with the deflection regressor at the estimate: the calibrated arm and
+    the load point at the centroid of the estimated markers (the first solve took both at
+    the start; evaluation uses the estimate), until the load point settles. The same
+    parameters are estimated; the first solve's identifiability and 'before' statistics
+    are kept. Returns the measurements and initial values of the last solve too."""
+    t0 = time.perf_counter()
+    first = result
+    markers = [m for _, m, _, _ in meas.pose_batches]
+    for _ in range(DEFLECTION_ROUNDS):
+        load = np.mean([result.markers[m][:3, 3] for m in markers], axis=0)
+        model = result.deflection
+        if np.linalg.norm(load - model.load_point) < DEFLECTION_LOAD_TOL and result is not first:
+            break
+        meas = replace(meas, deflection=replace(model, load_point=load))
+        init = replace(init, arm=result.arm, trackers=dict(result.trackers),
+                       markers=dict(result.markers))
+        result = solve(meas, init, hold=~first.identifiability.free, **kwargs)
+    if result is first:
+        return meas, init, result
+    fit = result.fit
+    for key in ("chi2_measurements_before", "position_rms_before"):
+        fit[key] = first.fit[key]
+    fit["iterations"] = int(first.fit["iterations"] + fit["iterations"])
+    if "reidentified" in first.fit:
+        fit["reidentified"] = first.fit["reidentified"]
+    _carry_identifiability(result, first, np.zeros(first.identifiability.free.size, bool))
+    fit["seconds"]["deflection_at_estimate"] = time.perf_counter() - t0
+    return meas, init, result
 
 
 def _wrench_span(meas, wanted: bool) -> tuple[bool, str | None]:

@@ -120,7 +120,9 @@ def read_parameters(file: Path, arm: Arm, extra=()) -> pd.DataFrame:
                                  f"ft_sensor.x ...)")
     lacking = [n for n in [*arm.param_names, *extra] if n not in set(names)]
     if lacking:
-        raise DatasetError(file, f"has no row for {', '.join(lacking)} of arm.yaml")
+        where = "arm.yaml" if all(n in arm.param_names for n in lacking) else \
+            "arm.yaml and deflection.yaml"
+        raise DatasetError(file, f"has no row for {', '.join(lacking)} of {where}")
     flag = df["identifiable"].str.lower()
     bad = ~flag.isin(("true", "false", "1", "0")).to_numpy()
     if bad.any():

@@ -582,9 +582,12 @@ def deflection_candidates(dataset: Dataset, methods=None, **kwargs) -> list[str]
     from probcal.model.deflection import Deflection, undetermined_terms
     from probcal.problem import initial_values, measurements
 
-    if dataset.poses is None:
-        raise CalibrationError(dataset.path, "--deflection needs open-loop poses (poses.csv)")
     meas = measurements(dataset, methods)
+    if not meas.pose_batches:
+        raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
+                                             "open-loop poses: it needs the open-loop method"
+                               + (" (--methods leaves it out)" if dataset.poses is not None
+                                  else " (poses.csv)"))
     init = initial_values(dataset, meas)
     arm = dataset.arm
     load = np.mean([init.markers[m][:3, 3] for _, m, _, _ in meas.pose_batches], axis=0)
@@ -603,15 +606,16 @@ def deflection_candidates(dataset: Dataset, methods=None, **kwargs) -> list[str]
 
 def select_deflection(dataset: Dataset, rung: Candidate, methods=None, *,
                       validation: Dataset | None = None, folds: int = 5,
-                      variance_factor: float = 1.0, **kwargs) -> tuple[Result, dict]:
+                      **kwargs) -> tuple[Result, dict]:
     """Forward selection of the deflecting joints (``calibrate --deflection auto``).
 
     From no deflection, each round fits ``rung`` with every determined joint not yet in
     the model added (its compliance and backlash) and scores it as :func:`select_model`
     does (validation, or K-fold cross-validation); the best joint is added when it lowers
     the score by more than :data:`DEFLECTION_MIN_GAIN`, else the selection stops. Returns
-    the chosen fit and fit.yaml's ``deflection_selection`` mapping (lengths in the
-    dataset's units)."""
+    the chosen fit (its fit.yaml ``model`` entry as :func:`calibrate_model` writes it,
+    with the variance factor that fit's prior was scaled by) and fit.yaml's
+    ``deflection_selection`` mapping (lengths in the dataset's units)."""
     t0 = time.perf_counter()
     units = dataset.arm.units
     kwargs.pop("deflection", None)
@@ -625,7 +629,14 @@ def select_deflection(dataset: Dataset, rung: Candidate, methods=None, *,
                            tolerances=(rung.tolerance,) if rung.tolerance else
                            DEFAULT_TOLERANCES[:1], flange_start=base.get("fit"),
                            deflection=list(joints) or None, **kwargs)
-        return float(sel.table["score_rmse"].iloc[0]), sel.fits[sel.chosen]
+        fit = sel.fits[sel.chosen]
+        info = {"name": rung.rung, "label": rung.label(units)}
+        if rung.tolerance is not None:
+            info["tolerance"] = {"length": rung.tolerance[0] / units.length_scale,
+                                 "angle": rung.tolerance[1] / units.angle_scale}
+            info["variance_factor"] = sel.variance_factor
+        fit.fit["model"] = info
+        return float(sel.table["score_rmse"].iloc[0]), fit
 
     chosen: list[str] = []
     best_score, best_fit = scored(chosen)

@@ -51,3 +51,15 @@ def test_bench_scaling_tiny():
     m = re.search(r"exponents: cpu N\^(-?\d+\.\d+) \((?:NOT )?linear\), peak memory "
                   r"N\^(-?\d+\.\d+) \(linear\)", out)
     assert m, out
+
+
+def test_deflection_consistency_tiny():
+    """Two seeds: the NEES line, the z table and the chi-square count are printed."""
+    r = subprocess.run([sys.executable, str(SCRIPTS / "deflection_consistency.py"),
+                        "--seeds", "2", "--poses", "30"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"mean NEES \d+\.\d+ on 4 \(99 % interval", r.stdout), r.stdout
+    assert len(re.findall(r"^  deflection\.j[23]\.(compliance|backlash) ", r.stdout, re.M)) == 4
+    assert re.search(r"passed: \d/2 with the deflection, 0/2 fitted rigid", r.stdout), r.stdout
+    assert "seed 2/2" in r.stderr

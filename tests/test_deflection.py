@@ -232,7 +232,14 @@ def test_deflection_yaml_round_trip_in_other_units_and_its_errors():
                  ({"gravity": [0, 0, 0]}, "gravity"),
                  ({"smoothing": -1}, "smoothing"),
                  ({"load_point": [1, 2]}, "load_point"),
-                 ({"joints": {"j2": {"compliance": "x", "backlash": 0}}}, "numbers")]
+                 ({"joints": {"j2": {"compliance": "x", "backlash": 0}}}, "must be a number"),
+                 ({"joints": {"j2": {"compliance": 0.1, "backlash": True}}}, "must be a number"),
+                 ({"smoothing": True}, "smoothing must be a number"),
+                 ({"gravity": [0, 0, True]}, "gravity"),
+                 ({"units": {}}, "units must give exactly"),
+                 ({"units": {"length": "mm"}}, "units must give exactly"),
+                 ({"units": {"lenght": "mm", "angle": "deg"}}, "units must give exactly"),
+                 ({"extra": 1}, "unknown keys")]
     from probcal.errors import DatasetError
     for change, word in bad_cases:
         with pytest.raises(DatasetError, match=word):
@@ -264,9 +271,48 @@ def test_command_line(tmp_path, capsys):
                       (["--deflection", "j1"], "j1 compliance: not determined"),
                       (["--deflection", "j2", "--gravity", "0,0,0"], "--gravity must be"),
                       (["--gravity", "0,0,-1"], "--gravity has no effect"),
-                      (["--deflection", " , "], "names no joint")]:
+                      (["--deflection", " , "], "names no joint"),
+                      (["--deflection", "j2", "--gravity", "0,0,1e-320"], "--gravity must be"),
+                      (["--deflection", "auto", "--methods", "cpa"], "cpa")]:
         assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "X"),
                      *args]) != 0
         err = capsys.readouterr().err
         assert msg in err and "Traceback" not in err, err
         assert not (tmp_path / "X").exists()
+
+
+def test_a_tiny_gravity_vector_is_normalised_without_underflow():
+    model = Deflection(joints=(1,), load_point=LOAD, gravity=[0, 0, -1e-320])
+    np.testing.assert_allclose(model.gravity, DOWN)
+    with pytest.raises(ValueError, match="gravity"):
+        Deflection(joints=(1,), load_point=LOAD, gravity=[0, 0, 0])
+
+
+def test_auto_with_a_prior_rung_records_the_variance_factor_its_fit_used(tmp_path):
+    """--deflection auto refits the prior rung with the deflection: fit.yaml's model entry
+    (which --predictive-cv and evaluate --uncertainty cv read) is that fit's, not the rigid
+    one's. On honest data the deflected fit's s0 is about 1, the rigid one's far above."""
+    from probcal.dataset import write as write_dataset
+    write_dataset(simulated(np.random.default_rng(14), 40, C_TRUE, B_TRUE), tmp_path / "D")
+    write_dataset(simulated(np.random.default_rng(15), 30, C_TRUE, B_TRUE), tmp_path / "V")
+    out = tmp_path / "R"
+    assert main(["calibrate", str(tmp_path / "D"), "--out", str(out), "--quiet",
+                 "--model", "prior", "--prior", "1mm,0.5deg", "--validation",
+                 str(tmp_path / "V"), "--deflection", "auto", "--predictive-cv"]) == 0
+    fit = yaml.safe_load((out / "fit.yaml").read_text())
+    assert set(fit["deflection_selection"]["chosen"]) >= {"j2", "j3"}
+    assert fit["model"]["name"] == "prior"
+    assert fit["model"]["variance_factor"] < 1.5
+    assert 0.6 < fit["predictive_variance"]["factor"] < 1.6
+
+
+def test_deflection_needs_the_open_loop_method(tmp_path, capsys):
+    assert main(["simulate", "--arm", "puma560", "--methods", "open-loop,cpa", "--seed", "1",
+                 "--out", str(tmp_path / "D")]) == 0
+    capsys.readouterr()
+    for d in ("auto", "j2"):
+        assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "X"),
+                     "--methods", "cpa", "--deflection", d]) == 2
+        err = capsys.readouterr().err
+        assert "needs the open-loop method (--methods leaves it out)" in err, err
+        assert "Traceback" not in err and not (tmp_path / "X").exists()

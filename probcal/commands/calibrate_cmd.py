@@ -100,7 +100,8 @@ def _gravity(text) -> tuple:
         g = [float(v) for v in parts]
     except ValueError:
         g = []
-    if len(g) != 3 or not all(abs(v) < float("inf") for v in g) or not any(g):
+    if len(g) != 3 or not all(abs(v) < float("inf") for v in g) or \
+            max(abs(v) for v in g) < 1e-300:
         raise ProbcalError(None, f"--gravity must be three numbers X,Y,Z (a direction in "
                                  f"frame 0, not zero), got {text!r}")
     return tuple(g)
@@ -189,14 +190,12 @@ def run(args) -> int:
             **kwargs)
     deflection_info = None
     if auto_deflection:
-        rung, vf = selection._candidate_of(result)
+        rung, _ = selection._candidate_of(result)
         previous = result.fit
         result, deflection_info = selection.select_deflection(
-            dataset, rung, methods, validation=validation, folds=args.folds,
-            variance_factor=vf, **kwargs)
-        for key in ("model", "model_selection"):
-            if key in previous:
-                result.fit[key] = previous[key]
+            dataset, rung, methods, validation=validation, folds=args.folds, **kwargs)
+        if "model_selection" in previous:               # the rung chosen without deflection
+            result.fit["model_selection"] = previous["model_selection"]
         result.fit["deflection_selection"] = deflection_info
         seconds = result.fit["seconds"]
         seconds["with_selection"] = previous["seconds"].get(

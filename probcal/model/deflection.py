@@ -17,9 +17,11 @@ joint j (1-based, axis z_{j-1} through o_{j-1}, frame 0 coordinates) the link an
 
 Both enter the kinematics only through the joint readings and linearly: ``q_link = q +
 D(q) e`` with ``e`` the deflection parameters (per modelled joint: compliance, then
-backlash) and ``D`` (N, n, k) the regressor. The fit computes ``D`` once at the starting
-geometry (an error of millimetres in 100 mm moment arms changes a deflection by about one
-percent of itself); evaluation computes it at the calibrated arm.
+backlash) and ``D`` (N, n, k) the regressor. Within one solve ``D`` is fixed (computed at
+that solve's starting geometry); probcal.calibration then solves again with ``D`` at the
+estimate (the calibrated arm, the load point at the estimated markers' centroid) until the
+load point settles, so that the fit and evaluation, which computes ``D`` at the
+calibrated arm, use the same model.
 """
 from __future__ import annotations
 
@@ -50,6 +52,10 @@ class Deflection:
 
     def __post_init__(self):
         g = np.asarray(self.gravity, dtype=float)
+        big = np.max(np.abs(g)) if g.shape == (3,) else 0.0
+        if not (np.isfinite(big) and big > 0):
+            raise ValueError(f"gravity must be a finite, non-zero 3-vector, got {g!r}")
+        g = g / big                                    # tiny or huge vectors: no underflow
         object.__setattr__(self, "gravity", g / np.linalg.norm(g))
         object.__setattr__(self, "load_point", np.asarray(self.load_point, dtype=float))
         object.__setattr__(self, "joints", tuple(int(j) for j in self.joints))
@@ -171,9 +177,14 @@ def to_dict(model: Deflection, arm: Arm, units) -> dict:
             "joints": joints}
 
 
+KEYS = ("units", "model", "gravity", "load_point", "smoothing", "joints")
+
+
 def from_dict(data, arm: Arm, file=None) -> Deflection:
     """The Deflection of a deflection.yaml mapping (its ``units``), or a DatasetError
-    naming what is wrong."""
+    naming what is wrong. Numbers must be YAML numbers (not booleans or strings); units
+    must name both a length and an angle unit."""
+    from probcal.dataset import _number, _vector3
     from probcal.errors import DatasetError
     from probcal.units import Units, UnitError
 
@@ -182,40 +193,32 @@ def from_dict(data, arm: Arm, file=None) -> Deflection:
 
     if not isinstance(data, dict):
         fail("must be a mapping with units, gravity, load_point, smoothing and joints")
-    missing = [k for k in ("units", "gravity", "load_point", "smoothing", "joints")
-               if k not in data]
+    missing = [k for k in KEYS if k not in data and k != "model"]
     if missing:
         fail(f"has no {', '.join(missing)}")
+    extra = sorted(str(k) for k in data if k not in KEYS)
+    if extra:
+        fail(f"unknown keys {extra} (use {', '.join(KEYS)})")
+    u = data["units"]
+    if not isinstance(u, dict) or set(u) != {"length", "angle"}:
+        fail(f"units must give exactly length and angle, like {{length: mm, angle: deg}}, "
+             f"got {u!r}")
     try:
-        units = Units.from_dict(data["units"])
+        units = Units.from_dict(u)
     except UnitError as e:
         fail(str(e))
     L, A = units.length_scale, units.angle_scale
-
-    def vector(key, n):
-        v = data[key]
-        try:
-            x = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            x = None
-        if x is None or x.shape != (n,) or not np.all(np.isfinite(x)):
-            fail(f"{key} must be {n} finite numbers, got {v!r}")
-        return x
-
-    gravity = vector("gravity", 3)
-    if np.linalg.norm(gravity) == 0:
+    gravity = _vector3(data["gravity"], file, "gravity")
+    if not np.any(gravity):
         fail("gravity must not be zero")
-    load = vector("load_point", 3) * L
-    try:
-        smoothing = float(data["smoothing"])
-    except (TypeError, ValueError):
-        fail(f"smoothing must be a number, got {data['smoothing']!r}")
-    if not (np.isfinite(smoothing) and smoothing > 0):
-        fail(f"smoothing must be above 0, got {data['smoothing']!r}")
+    load = _vector3(data["load_point"], file, "load_point") * L
+    smoothing = _number(data["smoothing"], file, "smoothing")
+    if not smoothing > 0:
+        fail(f"smoothing must be above 0, got {smoothing!r}")
     joints = data["joints"]
     if not isinstance(joints, dict) or not joints:
         fail("joints must map each deflecting joint to its compliance and backlash")
-    idx, values = [], {}
+    values = {}
     for name, terms in joints.items():
         if name not in arm.joint_names:
             fail(f"names joint {name!r}, not a joint of {arm.name}")
@@ -224,15 +227,10 @@ def from_dict(data, arm: Arm, file=None) -> Deflection:
             fail(f"{name} is {arm.joints[j].type}; only revolute joints deflect")
         if not isinstance(terms, dict) or set(terms) != set(TERMS):
             fail(f"{name} must have exactly compliance and backlash")
-        try:
-            c, b = float(terms["compliance"]), float(terms["backlash"])
-        except (TypeError, ValueError):
-            fail(f"{name}: compliance and backlash must be numbers")
-        if not (np.isfinite(c) and np.isfinite(b)):
-            fail(f"{name}: compliance and backlash must be finite")
-        idx.append(j)
+        c = _number(terms["compliance"], file, f"{name}.compliance")
+        b = _number(terms["backlash"], file, f"{name}.backlash")
         values[j] = (c * A / L, b * A)
-    order = sorted(idx)
+    order = sorted(values)
     return Deflection(joints=tuple(order), load_point=load, gravity=gravity,
                       smoothing=smoothing * L,
                       values=np.concatenate([values[j] for j in order]))
