@@ -9,6 +9,7 @@ A dataset is a folder::
     circles.csv      > at least one: open loop, circle point analysis, Jacobian measurement
     wrenches.csv    /
     truth/arm.yaml, truth/frames.yaml   optional: the model that generated synthetic data
+    truth/deflection.yaml               optional: its joint deflection (probcal.model.deflection)
 
 Units. ``arm.yaml``'s ``units: {length: m|mm, angle: rad|deg}`` (default m, rad) sets the
 unit of every length and angle in every file of the dataset. :func:`load` returns
@@ -511,6 +512,7 @@ class Dataset:
     truth_arm: Arm | None = None
     truth_frames: Frames | None = None
     path: Path | None = None
+    truth_deflection: object = None        # probcal.model.deflection.Deflection
 
     @property
     def methods(self) -> list[str]:
@@ -892,9 +894,15 @@ def load(path: str | Path) -> Dataset:
     if (root / "truth" / "frames.yaml").exists():
         f = root / "truth" / "frames.yaml"
         truth_frames = Frames.from_dict(read_yaml(f), units, f)
+    truth_deflection = None
+    if (root / "truth" / "deflection.yaml").exists():
+        from probcal.model.deflection import from_dict as deflection_from_dict
+        f = root / "truth" / "deflection.yaml"
+        truth_deflection = deflection_from_dict(read_yaml(f), arm, f)
     return Dataset(arm=arm, frames=frames, sensors=sensors, poses=tables.get("poses"),
                    circles=tables.get("circles"), wrenches=tables.get("wrenches"),
-                   truth_arm=truth_arm, truth_frames=truth_frames, path=root)
+                   truth_arm=truth_arm, truth_frames=truth_frames, path=root,
+                   truth_deflection=truth_deflection)
 
 
 def write(dataset: Dataset, path: str | Path) -> None:
@@ -920,6 +928,10 @@ def write(dataset: Dataset, path: str | Path) -> None:
         texts["truth/arm.yaml"] = _dump_yaml(dataset.truth_arm.to_dict(units))
     if dataset.truth_frames is not None:
         texts["truth/frames.yaml"] = _dump_yaml(dataset.truth_frames.to_dict(units))
+    if dataset.truth_deflection is not None:
+        from probcal.model.deflection import to_dict as deflection_dict
+        texts["truth/deflection.yaml"] = _dump_yaml(deflection_dict(dataset.truth_deflection,
+                                                                    arm, units))
     with atomic_folder(path, foreign=NOT_A_DATASET) as tmp:
         for name, text in texts.items():
             target = tmp / name

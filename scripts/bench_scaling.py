@@ -13,7 +13,9 @@ is not counted). Cases (N: rows of the measurement tables):
 - ``jmm5``: sarcos5, the Jacobian measurement alone, 5 joints (the wrench-span model,
   a latent lambda per trial; N = trials);
 - ``jmm7``: iiwa14, JMM alone, 7 joints;
-- ``fused``: puma560, open loop + CPA + JMM in one graph.
+- ``fused``: puma560, open loop + CPA + JMM in one graph;
+- ``deflection``: puma560, open loop (3 markers) whose j2 and j3 deflect under the tool's
+  weight, calibrated with ``deflection=["j2", "j3"]`` (docs/deflection.md).
 
 Printed per case and size: N, CPU and wall seconds, CPU per measurement, peak memory and
 peak per measurement, iterations, and ``result.fit['seconds']`` phases; then the fitted
@@ -22,7 +24,7 @@ exponents ``b`` of ``cpu ~ N^b`` and ``peak ~ N^b`` and a verdict: 'linear' when
 the circle fit (its points x points U; 3.2 GB at 20000 points) and a JMM gauge prior so
 loose that GTSAM's marginals failed and the dense fallback grew as K^3.
 
-    python scripts/bench_scaling.py [--cases cpa,jmm5,jmm7,fused] [--scales 1,2,4,8]
+    python scripts/bench_scaling.py [--cases cpa,jmm5,jmm7,fused,deflection] [--scales 1,2,4,8]
                                     [--repeats 2] [--seed 0]
 
 Exit status 0, or 1 when a case is not linear.
@@ -42,12 +44,16 @@ from benchtools import peak_memory
 
 LINEAR_EXPONENT = 1.15
 ALL = ["open-loop", "cpa", "jmm"]
-CASES = {  # name: (arm, methods, simulate options at scale k)
+DEFLECTION = (("j2", 0.02, 0.002), ("j3", -0.012, 0.0015))
+CASES = {  # name: (arm, methods, simulate options at scale k[, calibrate options])
     "cpa": ("puma560", ["cpa"], lambda k: {"cpa_points": 160 * k}),
     "jmm5": ("sarcos5", ["jmm"], lambda k: {"jmm_repeats": 10 * k}),
     "jmm7": ("iiwa14", ["jmm"], lambda k: {"jmm_repeats": 10 * k}),
     "fused": ("puma560", ALL, lambda k: {"poses": 200 * k, "cpa_points": 40 * k,
                                          "jmm_repeats": 4 * k}),
+    "deflection": ("puma560", ["open-loop"], lambda k: {"poses": 100 * k, "markers": 3,
+                                                        "tool_deflection": DEFLECTION},
+                   {"deflection": ["j2", "j3"]}),
 }
 
 
@@ -60,9 +66,10 @@ def exponent(n, values) -> float:
 
 
 def run_case(name: str, scales, repeats: int, seed: int) -> bool:
-    arm_name, methods, options = CASES[name]
+    arm_name, methods, options, *rest = CASES[name]
+    extra = rest[0] if rest else {}
     arm = builtin_arm(arm_name)
-    calibrate(simulate(arm, methods, "ideal", seed, **options(1)), methods)     # warm-up
+    calibrate(simulate(arm, methods, "ideal", seed, **options(1)), methods, **extra)  # warm-up
     print(f"{name}: {arm_name}, {' + '.join(methods)}")
     print(f"  {'N':>6} {'cpu s':>7} {'wall s':>7} {'cpu/N ms':>8} {'peak MiB':>8} "
           f"{'peak/N kB':>9} {'it':>3}  phases (s)")
@@ -73,10 +80,10 @@ def run_case(name: str, scales, repeats: int, seed: int) -> bool:
         cpu, wall = [], []
         for _ in range(repeats):
             t0, c0 = time.perf_counter(), time.process_time()
-            result = calibrate(ds, methods)
+            result = calibrate(ds, methods, **extra)
             wall.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
-        peak = peak_memory(lambda: calibrate(ds, methods))
+        peak = peak_memory(lambda: calibrate(ds, methods, **extra))
         phases = " ".join(f"{p} {v:.3f}" for p, v in result.fit["seconds"].items()
                           if p != "total")
         print(f"  {n:>6} {min(cpu):>7.3f} {min(wall):>7.3f} {1e3 * min(cpu) / n:>8.3f} "

@@ -316,3 +316,41 @@ def test_deflection_needs_the_open_loop_method(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "needs the open-loop method (--methods leaves it out)" in err, err
         assert "Traceback" not in err and not (tmp_path / "X").exists()
+
+
+def test_simulate_tool_deflection_matches_the_independent_model_and_is_recovered(tmp_path):
+    """probcal simulate --tool-deflection: the written marker positions equal the
+    independent model (plain DH of truth/arm.yaml at the deflected angles, truth frames)
+    to the noise; calibrate --deflection recovers truth/deflection.yaml within 4 sigma."""
+    from probcal.dataset import load
+    assert main(["simulate", "--arm", "puma560", "--methods", "open-loop", "--markers", "3",
+                 "--seed", "2", "--poses", "120", "--out", str(tmp_path / "D"),
+                 "--tool-deflection", "j2=0.02,0.002", "j3=-0.012,0.0015"]) == 0
+    ds = load(tmp_path / "D")
+    td, arm, fr = ds.truth_deflection, ds.truth_arm, ds.truth_frames
+    assert td.joints == (1, 2)
+    np.testing.assert_allclose(td.values, [0.02, 0.002, -0.012, 0.0015], rtol=1e-12)
+    tracker = next(iter(fr.trackers.values()))
+    load_point = np.mean([fr.markers[m][:3, 3] for m in fr.markers], axis=0)
+    np.testing.assert_allclose(td.load_point, load_point, atol=1e-12)
+    err = []
+    for _, row in ds.poses.iterrows():
+        q = row[arm.joint_names].to_numpy(float)
+        ql = true_link_angles(arm, q, (1, 2), (0.02, -0.012), (0.002, 0.0015), load_point,
+                              DOWN)
+        p = (tracker @ chain(arm, ql)[-1] @ fr.markers[row["marker"]])[:3, 3]
+        err.append(p - row[["x", "y", "z"]].to_numpy(float))
+    sigma = ds.sensors.poses["position_sigma"]
+    assert np.sqrt(np.mean(np.square(err))) < 1.5 * np.hypot(sigma, 1e-5)   # joint noise too
+    assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R"), "--quiet",
+                 "--deflection", "j2,j3"]) == 0
+    p = pd.read_csv(tmp_path / "R" / "parameters.csv").set_index("name")
+    scale = {"compliance": np.pi / 180, "backlash": np.pi / 180}      # deg/m and deg
+    for (name, term), v in zip([("j2", "compliance"), ("j2", "backlash"),
+                                ("j3", "compliance"), ("j3", "backlash")], td.values):
+        row = p.loc[f"deflection.{name}.{term}"]
+        assert abs(row["estimate"] * scale[term] - v) < 4 * row["std"] * scale[term], name
+    for bad, msg in [("j2=0.1", "JOINT=COMPLIANCE,BACKLASH"), ("j9=0.1,0", "'j9', not a joint")]:
+        assert main(["simulate", "--arm", "puma560", "--out", str(tmp_path / "X"),
+                     "--tool-deflection", bad]) == 2
+        assert not (tmp_path / "X").exists()

@@ -64,6 +64,11 @@ def register(subparsers) -> None:
     g.add_argument("--preload", type=float, default=0.0, metavar="N",
                    help="JMM, fewer than 6 joints: fixture preload in null(J_F^T), N "
                         "(default: 0)")
+    g.add_argument("--tool-deflection", nargs="+", metavar="JOINT=C,B", default=None,
+                   help="open loop: these revolute joints give under the tool's weight "
+                        "(docs/deflection.md): compliance C in rad per m of moment arm and "
+                        "half-backlash B in rad, e.g. j2=0.02,0.002; the truth is written to "
+                        "truth/deflection.yaml")
     g.add_argument("--holdout", type=positive_int, default=None, metavar="N",
                    help="also write N held-out open-loop poses of the same truth, frames "
                         "and devices (new random configurations) as a second dataset, "
@@ -76,6 +81,20 @@ def register(subparsers) -> None:
     o.add_argument("--no-nominal-frames", action="store_true",
                    help="write no frame guesses in frames.yaml (default: rough guesses)")
     p.set_defaults(func=run)
+
+
+def _tool_deflection(text: str) -> tuple:
+    """``JOINT=C,B`` -> (joint, compliance, backlash), SI numbers."""
+    name, sep, rest = str(text).partition("=")
+    parts = rest.split(",")
+    try:
+        if not sep or not name.strip() or len(parts) != 2:
+            raise ValueError
+        c, b = (float(v) for v in parts)
+    except ValueError:
+        raise ProbcalError(None, f"--tool-deflection takes JOINT=COMPLIANCE,BACKLASH (rad/m, "
+                                 f"rad), got {text!r}") from None
+    return name.strip(), c, b
 
 
 def run(args) -> int:
@@ -91,6 +110,8 @@ def run(args) -> int:
     kwargs = dict(markers=args.markers, orientation=args.orientation, preload=args.preload,
                   units=args.units,
                   nominal_frames="none" if args.no_nominal_frames else "rough", **given)
+    if args.tool_deflection:
+        kwargs["tool_deflection"] = tuple(_tool_deflection(t) for t in args.tool_deflection)
     if args.holdout_out is not None and args.holdout is None:
         raise ProbcalError(None, "--holdout-out needs --holdout N")
     from probcal.simulate import parse_methods
@@ -105,6 +126,9 @@ def run(args) -> int:
                                  f"with fewer than 6 joints have ({arm.name} has {arm.n})")
     if args.cpa_points is not None and "cpa" not in methods:
         raise ProbcalError(None, "--cpa-points: a CPA option, but --methods has no cpa")
+    if args.tool_deflection and "open-loop" not in methods:
+        raise ProbcalError(None, "--tool-deflection moves the open-loop poses, but --methods "
+                                 "has no open-loop")
     if args.poses is not None and "open-loop" not in methods:
         raise ProbcalError(None, "--poses: the open-loop poses, but --methods has no "
                                  "open-loop")

@@ -211,15 +211,22 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
 
 
 def _truth(dataset, params: pd.DataFrame, cov: pd.DataFrame | None, units: Units):
-    """Add truth, error, z to the DH rows; NEES of the estimated DH parameters."""
+    """Add truth, error, z to the DH rows (and deflection rows, with truth/deflection.yaml);
+    NEES of those estimated."""
     truth_arm = dataset.truth_arm
     scale = np.array([units.scale(k) for k in truth_arm.param_kinds])
     truth = dict(zip(truth_arm.param_names, truth_arm.params / scale))
+    td = getattr(dataset, "truth_deflection", None)
+    if td is not None:                              # truth/deflection.yaml (simulated)
+        kinds = td.kinds() * len(td.joints)
+        truth.update({n: v / units.scale(k)
+                      for n, k, v in zip(td.names(truth_arm), kinds, td.values)})
     params["truth"] = [truth.get(n, np.nan) for n in params["name"]]
     params["error"] = _wrap(params["estimate"] - params["truth"], params["kind"], units)
     with np.errstate(invalid="ignore", divide="ignore"):
         params["z"] = np.where(params["identifiable"], params["error"] / params["std"], np.nan)
-    est = params[(params["group"] == "dh") & params["identifiable"] & params["truth"].notna()]
+    est = params[params["group"].isin(("dh", "deflection")) & params["identifiable"]
+                 & params["truth"].notna()]
     out = {"n": int(len(est)),
            "within_2sigma": int((est["z"].abs() <= 2.0).sum())}
     if cov is not None and len(est) and set(est["name"]) <= set(cov.index):

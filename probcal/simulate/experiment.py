@@ -9,7 +9,10 @@ arm, frames and devices of a seed do not depend on which methods are asked for):
   (the CPA marker is the Bird receiver ``bird_receiver`` in ``sarcos1993``), the F/T sensor frame
   ``ft_sensor = T_0n(q0) @ ft2last`` (true arm, clamped configuration);
 - the devices' systematic errors (:mod:`probcal.simulate.profiles`, :mod:`probcal.sensors`),
-  then each method's configurations and noise (:mod:`.open_loop`, :mod:`.cpa`, :mod:`.jmm`).
+  then each method's configurations and noise (:mod:`.open_loop`, :mod:`.cpa`, :mod:`.jmm`);
+- with ``tool_deflection``, the open-loop poses' joints deflect under the tool's weight
+  (:mod:`probcal.model.deflection`; load at the markers' centroid, gravity -z of frame 0),
+  written as ``truth/deflection.yaml``.
 
 The nominal ``frames.yaml`` holds rough guesses (``nominal_frames="rough"``: trackers
 within ~5 cm and 3 deg, markers and the clamp within ~5 mm and 3 deg, the F/T frame
@@ -68,6 +71,7 @@ class Options:
     nominal_frames: str = "rough"    # "rough" guesses in frames.yaml, or "none"
     units: Units | None = None       # file units (default: the arm's)
     sigmas: dict | None = None       # ideal profile: sensors.yaml sigmas (SI) to use
+    tool_deflection: tuple = ()      # open loop: ((joint, compliance rad/m, backlash rad), ...)
 
     def check(self) -> "Options":
         def need(ok, what):
@@ -174,18 +178,20 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
             T[:3, :3] = np.eye(3)
     circle_markers = markers if dev.circle_marker is None else {dev.circle_marker: cpa_marker}
     masses = np.full(nominal.n, opts.link_mass)
+    tool_deflection = _tool_deflection(nominal, opts.tool_deflection, markers)
 
     tables, used_trackers, used_markers, sensor2base = {}, {}, {}, None
     if "open-loop" in methods:
         name = dev.pose_tracker.name
         tables["poses"] = simulate_open_loop(
             true_arm, limits, tracker_T[name], markers, dev.pose_tracker, dev.joints,
-            rng["open-loop"], poses=opts.poses, orientation=opts.orientation, tracker_name=name)
+            rng["open-loop"], poses=opts.poses, orientation=opts.orientation, tracker_name=name,
+            deflection=tool_deflection)
         if holdout:
             held = simulate_open_loop(
                 true_arm, limits, tracker_T[name], markers, dev.pose_tracker, dev.joints,
                 rng["holdout"], poses=holdout, orientation=opts.orientation,
-                tracker_name=name)
+                tracker_name=name, deflection=tool_deflection)
             held["pose"] += opts.poses
         used_trackers[name] = tracker_T[name]
         used_markers.update(markers)
@@ -229,7 +235,8 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
         getattr(stated, section).update(sigmas)
     ds = Dataset(arm=nominal, frames=frames, sensors=stated, poses=tables.get("poses"),
                  circles=tables.get("circles"), wrenches=tables.get("wrenches"),
-                 truth_arm=true_arm, truth_frames=truth_frames)
+                 truth_arm=true_arm, truth_frames=truth_frames,
+                 truth_deflection=tool_deflection if "open-loop" in methods else None)
     if not holdout:
         return ds, None
     name = dev.pose_tracker.name                  # the held-out poses' tracker and markers
@@ -241,4 +248,37 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
                         markers={k: used_markers[k] for k in markers},
                         point_markers={k for k in points if k in markers})
     return ds, Dataset(arm=nominal, frames=held_frames, sensors=stated, poses=held,
-                       truth_arm=true_arm, truth_frames=held_truth)
+                       truth_arm=true_arm, truth_frames=held_truth,
+                       truth_deflection=tool_deflection)
+
+
+def _tool_deflection(arm: Arm, terms, markers: dict):
+    """The true joint deflection of ``terms`` ((joint, compliance, backlash), SI), the
+    load at the centroid of the open-loop markers and gravity along -z of frame 0; None
+    when there are none."""
+    if not terms:
+        return None
+    from probcal.model.deflection import Deflection
+    values, joints = {}, []
+    for entry in terms:
+        try:
+            name, c, b = entry
+            c, b = float(c), float(b)
+        except (TypeError, ValueError):
+            raise ProbcalError(None, f"simulate: tool_deflection entries are (joint, "
+                                     f"compliance, backlash), got {entry!r}") from None
+        if name not in arm.joint_names:
+            raise ProbcalError(None, f"simulate: tool_deflection names {name!r}, not a joint "
+                                     f"of {arm.name} ({', '.join(arm.joint_names)})")
+        j = arm.joint_index(name)
+        if arm.joints[j].type != "revolute":
+            raise ProbcalError(None, f"simulate: tool_deflection: {name} is "
+                                     f"{arm.joints[j].type}; only revolute joints deflect")
+        if not (np.isfinite(c) and np.isfinite(b)):
+            raise ProbcalError(None, f"simulate: tool_deflection of {name} must be finite")
+        joints.append(j)
+        values[j] = (c, b)
+    order = sorted(set(joints))
+    load = np.mean([T[:3, 3] for T in markers.values()], axis=0)
+    return Deflection(joints=tuple(order), load_point=load,
+                      values=np.concatenate([values[j] for j in order]))

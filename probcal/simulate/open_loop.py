@@ -1,7 +1,9 @@
 """Open-loop experiment: a tracker measures markers on the last link at random poses.
 
 Configurations are uniform over the joint limits shrunk by 10 % (the central 90 % of
-each range); each pose gets one joint-sensor reading, shared by its markers' rows.
+each range); each pose gets one joint-sensor reading, shared by its markers' rows. With a
+joint ``deflection`` (probcal.model.deflection) the links sit at the deflected angles of
+the true configuration while the joint sensors read the configuration itself.
 """
 from __future__ import annotations
 
@@ -15,7 +17,8 @@ from probcal.simulate.tracking import marker_table
 
 def simulate_open_loop(arm: Arm, limits, base2tracker, markers: dict, tracker, joints,
                        rng: np.random.Generator, poses: int = 250, orientation: bool = False,
-                       tracker_name: str = "tracker", shrink: float = 0.1) -> pd.DataFrame:
+                       tracker_name: str = "tracker", shrink: float = 0.1,
+                       deflection=None) -> pd.DataFrame:
     """The ``poses.csv`` table (SI) of ``poses`` random poses of the true ``arm``.
 
     ``limits`` (n, 2) are the nominal joint limits; ``markers`` maps name -> marker2last;
@@ -23,5 +26,6 @@ def simulate_open_loop(arm: Arm, limits, base2tracker, markers: dict, tracker, j
     """
     q_true = random_configurations(limits, poses, rng, shrink)
     readings = joints.measure(q_true, rng)
-    return marker_table(arm, q_true, readings, base2tracker, markers, tracker, rng,
+    q_link = q_true if deflection is None else deflection.link_angles(arm, q_true)
+    return marker_table(arm, q_link, readings, base2tracker, markers, tracker, rng,
                         orientation, tracker_name)
