@@ -267,9 +267,15 @@ class Selection:
         for _, r in self.table.iterrows():
             mark = "  <- chosen" if r["chosen"] else ""
             lines.append(f"  {r['model']:<{width}}  {int(r['dh_estimated']):>7}  "
-                         f"{r['train_rmse'] / L:>7.3f} {units.length:<2}  "
-                         f"{r['score_rmse'] / L:>8.3f} {units.length:<2}{mark}")
+                         f"{_length(r['train_rmse'] / L, units.length, 7)} {units.length:<2}  "
+                         f"{_length(r['score_rmse'] / L, units.length, 8)} {units.length:<2}{mark}")
         return "\n".join(lines)
+
+
+def _length(v, unit: str, width: int) -> str:
+    """A table cell: a length in ``unit`` to the micrometre (3 decimals in mm, 6 in m)."""
+    v = float("nan") if v is None else float(v)
+    return f"{v:>{width}.{3 if unit == 'mm' else 6}f}"
 
 
 def _num(v) -> float | None:
@@ -567,7 +573,8 @@ def joint_sigma_text(info: dict) -> str:
         tag = " (stated)" if r["stated"] else ""
         mark = "  <- chosen" if r["chosen"] else ""
         lines.append(f"  {r['joint_sigma']:>10.4g} {info['angle_unit']:<3}  "
-                     f"{r['score_rmse']:>7.3f} {info['length_unit']}{tag}{mark}")
+                     f"{_length(r['score_rmse'], info['length_unit'], 7)} "
+                     f"{info['length_unit']}{tag}{mark}")
     return "\n".join(lines)
 
 
@@ -686,6 +693,7 @@ def deflection_text(info: dict) -> str:
     for r in info["steps"]:
         mark = "  <- added" if r["added"] and r["joints"] else ""
         label = ", ".join(r["joints"]) or "none"
-        lines.append(f"  {label:<{width}}  {r['score_rmse']:>7.3f} {info['length_unit']}{mark}")
+        lines.append(f"  {label:<{width}}  {_length(r['score_rmse'], info['length_unit'], 7)} "
+                     f"{info['length_unit']}{mark}")
     lines.append(f"  chosen: {', '.join(info['chosen']) or 'no deflection'}")
     return "\n".join(lines)
