@@ -228,7 +228,9 @@ def _truth(dataset, params: pd.DataFrame, cov: pd.DataFrame | None, units: Units
     est = params[params["group"].isin(("dh", "deflection")) & params["identifiable"]
                  & params["truth"].notna()]
     out = {"n": int(len(est)),
-           "within_2sigma": int((est["z"].abs() <= 2.0).sum())}
+           "within_2sigma": int((est["z"].abs() <= 2.0).sum()),
+           "what": "DH and joint deflection parameters" if (est["group"] == "deflection").any()
+           else "DH parameters"}
     if cov is not None and len(est) and set(est["name"]) <= set(cov.index):
         C = cov.loc[est["name"], est["name"]].to_numpy(float)
         e = est["error"].to_numpy(float)

@@ -436,7 +436,8 @@ def _truth_section(data, figures) -> str:
     out = ['<section id="truth"><h2>Errors against truth (synthetic data)</h2>']
     if "nees" in t:
         text, cls = _nees_verdict(t["p_value"])
-        out.append(f"<p>{t['within_2sigma']} of {t['n']} estimated DH parameters lie within "
+        out.append(f"<p>{t['within_2sigma']} of {t['n']} estimated "
+                   f"{t.get('what', 'DH parameters')} lie within "
                    f"2σ of the truth (about 95 % expected). Normalized estimation error "
                    f"squared eᵀC⁻¹e = {t['nees']:.2f} on {t['dof']} parameters, "
                    f"p = {t['p_value']:.3g}: <b class=\"{cls}\">{_e(text)}</b> (the "
