@@ -27,7 +27,7 @@ from probcal.classic.jmm import wrench_directions
 from probcal.dataset import Dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
-from probcal.model.deflection import DOWN, Deflection, deflection_joints, undetermined_terms
+from probcal.model.deflection import DOWN, Deflection, deflection_joints, with_determined_terms
 from probcal.problem import initial_values, measurements
 from probcal.reweight import scale_noise, scales_settled, updated_scales
 from probcal.solve import Result, identify, solve
@@ -124,8 +124,9 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
 
 
 def _deflection_model(dataset, meas, init, joints, gravity, start):
-    """The Deflection of ``joints`` (names) at the load point of the starting markers, or
-    a CalibrationError naming a term the poses cannot determine."""
+    """The Deflection of ``joints`` (names) at the load point of the starting markers, its
+    terms the poses cannot determine held at 0, or a CalibrationError naming a joint none
+    of whose terms they determine."""
     file = None if dataset.path is None else dataset.path / "poses.csv"
     if not meas.pose_batches:
         raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
@@ -137,12 +138,10 @@ def _deflection_model(dataset, meas, init, joints, gravity, start):
     model = Deflection(joints=idx, load_point=np.mean(points, axis=0),
                        gravity=DOWN if gravity is None else gravity)
     q = np.vstack([b.q for _, _, b, _ in meas.pose_batches])
-    bad = undetermined_terms(model, init.arm, model.regressor(init.arm, q))
-    if bad:
-        raise CalibrationError(file, bad[0])
+    model = with_determined_terms(model, init.arm, model.regressor(init.arm, q), file)
     old = getattr(start, "deflection", None) if start is not None else None
     if old is not None and old.joints == model.joints and \
-            np.allclose(old.gravity, model.gravity):
+            np.allclose(old.gravity, model.gravity) and np.array_equal(old.free, model.free):
         return old            # a warm start: the same load point, from its values
     return model
 

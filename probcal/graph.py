@@ -195,14 +195,23 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
         ([], list(meas.pose_batches))
     jsig_pose = jsig * meas.open_loop_joint_scale
     e_key = None
-    if meas.deflection is not None and meas.pose_batches:
+    if meas.deflection is not None and meas.pose_batches and meas.deflection.free.any():
         e_key = S("e", 0)
-        values.insert(e_key, np.asarray(meas.deflection.values, dtype=float).copy())
-        dims[e_key] = meas.deflection.size
+        free_terms = meas.deflection.free
+        values.insert(e_key, np.asarray(meas.deflection.values, dtype=float)[free_terms].copy())
+        dims[e_key] = int(free_terms.sum())
         nuisance.append((e_key, "deflection", "vector"))
 
-    def deflected(q):                  # the regressor at the starting geometry (module doc)
-        return None if e_key is None else (meas.deflection.regressor(init.arm, q), e_key)
+    def deflected(q):
+        """(D, key): the estimated terms' regressor at this solve's starting geometry
+        (probcal.model.deflection; held terms stay at their values, 0)."""
+        if e_key is None:
+            return None
+        D = meas.deflection.regressor(init.arm, q)
+        fixed = D[:, :, ~free_terms] @ meas.deflection.values[~free_terms]
+        if np.any(fixed):
+            raise ValueError("held deflection terms must be 0")
+        return D[:, :, free_terms], e_key
 
     for tracker, marker, batch, ids in singles:
         tk = tracker_key(tracker)

@@ -583,10 +583,10 @@ DEFLECTION_MIN_GAIN = 0.01
 
 
 def deflection_candidates(dataset: Dataset, methods=None, **kwargs) -> list[str]:
-    """Revolute joints whose compliance and backlash the training poses determine
-    (probcal.model.deflection.undetermined_terms at the nominal, frames from a plain
-    registration)."""
-    from probcal.model.deflection import Deflection, undetermined_terms
+    """Revolute joints whose compliance or backlash the training poses determine
+    (probcal.model.deflection.undetermined at the nominal, frames from a plain
+    registration; a term they do not determine is held at 0 in the fits)."""
+    from probcal.model.deflection import Deflection, undetermined
     from probcal.problem import initial_values, measurements
 
     meas = measurements(dataset, methods)
@@ -606,7 +606,7 @@ def deflection_candidates(dataset: Dataset, methods=None, **kwargs) -> list[str]
             continue
         model = Deflection(joints=(j,), load_point=load,
                            **({} if gravity is None else {"gravity": gravity}))
-        if not undetermined_terms(model, arm, model.regressor(arm, q)):
+        if len(undetermined(model, arm, model.regressor(arm, q))) < 2:
             out.append(joint.name)
     return out
 

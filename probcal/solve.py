@@ -212,14 +212,17 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         kind = next(kd for kk, _, kd in problem.nuisance_keys if kk == k)
         if label == "deflection":
             model = meas.deflection
-            deflection = model.with_values(values.atVector(k))
-            for name, knd, v in zip(model.names(arm), model.kinds() * len(model.joints),
-                                    deflection.values):
-                names.append(name)
-                kinds.append(knd)
-                nominal.append(0.0)
-                estimate.append(float(v))
-            blocks.append(np.eye(model.size))
+            full = model.values.copy()
+            full[model.free] = values.atVector(k)
+            deflection = model.with_values(full)
+            for name, knd, v, f in zip(model.names(arm), model.kinds() * len(model.joints),
+                                       deflection.values, model.free):
+                if f:
+                    names.append(name)
+                    kinds.append(knd)
+                    nominal.append(0.0)
+                    estimate.append(float(v))
+            blocks.append(np.eye(int(model.free.sum())))
             continue
         if kind == "pose3":
             T = values.atPose3(k).matrix()
@@ -263,6 +266,22 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     dh_part = pd.concat([rows[rows.name.isin(order)], held_rows], ignore_index=True)
     dh_part = dh_part.iloc[np.argsort([order[n] for n in dh_part.name], kind="stable")]
     parameters = pd.concat([dh_part, rows[~rows.name.isin(order)]], ignore_index=True)
+    model = meas.deflection if meas.pose_batches else None
+    if model is not None and not model.free.all():
+        # terms the poses cannot determine: held at 0, reported as such
+        if deflection is None:
+            deflection = model
+        held_names = [n for n, f in zip(model.names(arm), model.free) if not f]
+        kinds_all = dict(zip(model.names(arm), model.kinds() * len(model.joints)))
+        parameters = pd.concat([parameters, pd.DataFrame({
+            "name": held_names, "kind": [kinds_all[n] for n in held_names], "nominal": 0.0,
+            "estimate": 0.0, "std": np.nan, "identifiable": False})], ignore_index=True)
+        # DH, then the deflection terms in the model's order, then the frames
+        place = {n: i for i, n in enumerate(model.names(arm))}
+        key = [(0, i) if n in order else (1, place[n]) if n in place else (2, i)
+               for i, n in enumerate(parameters["name"])]
+        parameters = parameters.iloc[sorted(range(len(key)), key=key.__getitem__)]
+        parameters = parameters.reset_index(drop=True)
     covariance = pd.DataFrame(cov, index=names, columns=names)
     covariance_all = covariance.copy()
     aliased = [arm.param_names[k] for k in (ident.aliases or {})]
@@ -312,7 +331,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         "n_measurement_rows": m,
         "n_estimated": int(len(names)),
         "n_held": int((~ident.free).sum()),
-        "held": ident.reasons(arm.param_names),
+        "held": {**ident.reasons(arm.param_names),
+                 **(meas.deflection.held if meas.deflection is not None else {})},
         "seconds": {"identifiability": t_ident - t0, "optimize": t_opt - t_ident,
                     "covariance": t_cov - t_opt, "total": time.perf_counter() - t0},
     }

@@ -58,6 +58,9 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
         lines.append(f"  combined: {', '.join(joint)}")
     for _, r in defl.iterrows():
         name = r["name"][len("deflection."):]
+        if not r["identifiable"]:
+            lines.append(f"  deflection {name}: held at 0 (not determined by these poses)")
+            continue
         scale = units.scale(r["kind"])
         unit = (f"{units.angle}/{units.length}" if r["kind"] == "compliance" else units.angle)
         lines.append(f"  deflection {name}: {r['estimate'] / scale:.4g} +/- "

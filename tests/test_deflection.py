@@ -137,11 +137,12 @@ def test_factor_jacobian_wrt_deflection_matches_central_differences(kind):
     np.testing.assert_allclose(block, num, atol=1e-5 * max(1.0, np.abs(num).max()))
 
 
-def simulated(rng, n_poses, c, b, sigma=5e-5, joints=(1, 2)):
-    """Three point markers on the puma560 read at random poses by a tracker; the link
-    angles are the readings deflected by (c, b) (the independent model above)."""
-    q = rng.uniform(np.radians([-150, -100, -120, -200, -90, -200]),
-                    np.radians([150, 100, 120, 200, 90, 200]), size=(n_poses, PUMA.n))
+def simulated(rng, n_poses, c, b, sigma=5e-5, joints=(1, 2),
+              low=(-150, -100, -120, -200, -90, -200), high=(150, 100, 120, 200, 90, 200)):
+    """Three point markers on the puma560 read at random poses (uniform in ``low`` ..
+    ``high``, deg) by a tracker; the link angles are the readings deflected by (c, b) (the
+    independent model above)."""
+    q = rng.uniform(np.radians(low), np.radians(high), size=(n_poses, PUMA.n))
     Ttb = make_transform(so3_exp([0.1, -0.2, 0.3]), [1.5, -0.4, 0.2])
     pts = [np.array([0.05, 0.0, 0.1]), np.array([-0.04, 0.03, 0.13]),
            np.array([0.01, -0.06, 0.11])]
@@ -354,3 +355,32 @@ def test_simulate_tool_deflection_matches_the_independent_model_and_is_recovered
         assert main(["simulate", "--arm", "puma560", "--out", str(tmp_path / "X"),
                      "--tool-deflection", bad]) == 2
         assert not (tmp_path / "X").exists()
+
+
+def test_a_term_the_poses_cannot_determine_is_held_at_zero_and_reported(tmp_path, capsys):
+    """j2 kept between -90 and -50 deg: the weight's moment about it never changes sign, so
+    its backlash is only a constant offset (absorbed by j2's theta_offset). It is held at 0,
+    reported not identifiable with the reason, and the compliance is still recovered."""
+    from probcal.dataset import write as write_dataset
+    from probcal.results import load_result, write_result
+    ds = simulated(np.random.default_rng(6), 60, (0.02,), (0.002,), joints=(1,),
+                   low=(-150, -90, -20, -200, -90, -200), high=(150, -50, 20, 200, 90, 200))
+    r = calibrate(ds, deflection=["j2"])
+    p = r.parameters.set_index("name")
+    assert not p.loc["deflection.j2.backlash", "identifiable"]
+    assert np.isnan(p.loc["deflection.j2.backlash", "std"])
+    assert p.loc["deflection.j2.backlash", "estimate"] == 0.0
+    assert "hardly changes sign" in r.fit["held"]["deflection.j2.backlash"]
+    c = p.loc["deflection.j2.compliance"]
+    assert c["identifiable"] and abs(c["estimate"] - 0.02) < 4 * c["std"]
+    assert 1e-3 < r.fit["p_value"] < 0.999
+    names = list(r.parameters["name"])
+    assert names.index("deflection.j2.backlash") == names.index("deflection.j2.compliance") + 1
+    write_result(r, tmp_path / "R")
+    back = load_result(tmp_path / "R")
+    assert "deflection.j2.backlash" not in back["covariance"].index
+    write_dataset(ds, tmp_path / "D")
+    assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R2"),
+                 "--deflection", "j2"]) == 0
+    assert "deflection j2.backlash: held at 0 (not determined" in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "R2"), str(tmp_path / "D")]) == 0

@@ -49,6 +49,9 @@ class Deflection:
     gravity: np.ndarray = field(default_factory=lambda: np.array(DOWN))   # (3,) unit, frame 0
     smoothing: float = SMOOTHING
     values: np.ndarray | None = None           # (2 k,) [c_j, b_j] per joint; None = zeros
+    # (2 k,) bool: terms estimated; a held one stays at its value (0: not determined)
+    free: np.ndarray | None = None
+    held: dict = field(default_factory=dict)   # held term name -> why
 
     def __post_init__(self):
         g = np.asarray(self.gravity, dtype=float)
@@ -63,6 +66,11 @@ class Deflection:
         if v.shape != (self.size,):
             raise ValueError(f"deflection values must be ({self.size},), got {v.shape}")
         object.__setattr__(self, "values", v)
+        f = np.ones(self.size, dtype=bool) if self.free is None else \
+            np.asarray(self.free, dtype=bool)
+        if f.shape != (self.size,):
+            raise ValueError(f"deflection free mask must be ({self.size},), got {f.shape}")
+        object.__setattr__(self, "free", f)
 
     @property
     def size(self) -> int:
@@ -115,22 +123,48 @@ def moment_arms(arm: Arm, q, load_point, gravity) -> np.ndarray:
 MIN_SPREAD = {"compliance": 0.005, "backlash": 0.1}
 
 
-def undetermined_terms(model: Deflection, arm: Arm, D: np.ndarray) -> list[str]:
-    """Messages for the terms the poses cannot determine (their regressor hardly varies:
-    then they only shift the joint offset)."""
-    out = []
+def undetermined(model: Deflection, arm: Arm, D: np.ndarray) -> dict:
+    """Term index -> why, for the terms the poses cannot determine (their regressor hardly
+    varies: then they only shift the joint offset)."""
+    out = {}
     cols = D.reshape(-1, arm.n, model.size)
     for i, j in enumerate(model.joints):
         for t, term in enumerate(TERMS):
             spread = float(np.std(cols[:, j, 2 * i + t]))
             if spread < MIN_SPREAD[term]:
-                what = (f"the load's moment arm about its axis varies by {1e3 * spread:.2g} mm"
+                what = (f"the load's moment arm about its axis has a standard deviation of "
+                        f"{1e3 * spread:.2g} mm over the poses, below 5 mm"
                         if term == "compliance" else
-                        "the load's moment about its axis hardly changes sign")
-                out.append(f"{arm.joints[j].name} {term}: not determined by these poses "
-                           f"({what}; needs {MIN_SPREAD[term] * (1e3 if term == 'compliance' else 1):g}"
-                           f"{' mm' if term == 'compliance' else ' std of tanh(m / s)'})")
+                        f"the load's moment about its axis hardly changes sign (std of "
+                        f"tanh(m / s) {spread:.2g}, below 0.1)")
+                out[2 * i + t] = f"{arm.joints[j].name} {term}: not determined by these poses ({what})"
     return out
+
+
+def undetermined_terms(model: Deflection, arm: Arm, D: np.ndarray) -> list[str]:
+    """The messages of :func:`undetermined`, in term order."""
+    return [msg for _, msg in sorted(undetermined(model, arm, D).items())]
+
+
+def with_determined_terms(model: Deflection, arm: Arm, D: np.ndarray, file=None) -> Deflection:
+    """``model`` with the terms the poses cannot determine held at 0 (and why); a joint
+    none of whose terms is determined is a CalibrationError naming it."""
+    from probcal.errors import CalibrationError
+    bad = undetermined(model, arm, D)
+    for i, j in enumerate(model.joints):
+        if 2 * i in bad and 2 * i + 1 in bad:
+            raise CalibrationError(file, f"{bad[2 * i]}; and its backlash neither: "
+                                         f"{arm.joints[j].name} cannot be modelled from these "
+                                         f"poses")
+    if not bad:
+        return model
+    free = model.free.copy()
+    free[list(bad)] = False
+    values = model.values.copy()
+    values[list(bad)] = 0.0
+    names = model.names(arm)
+    return replace(model, free=free, values=values,
+                   held={names[k]: msg for k, msg in bad.items()})
 
 
 def deflection_joints(arm: Arm, names, file=None) -> tuple:
