@@ -445,3 +445,30 @@ def test_circle_and_line_fits_take_memory_linear_in_the_points():
     for fit in (fit_circle, fit_line):
         small, large = peak(fit, 1000), peak(fit, 8000)
         assert large < 12 * small, (fit.__name__, small, large)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+@pytest.mark.parametrize("readings", [[0.0, 3.3, 6.6, 9.9], [0.0, 5.0, 10.0],
+                                      [-4.0, -0.5, 2.9, 6.4, 9.9]])
+def test_fit_circle_sign_with_reading_steps_of_half_a_turn_or_more(sign, readings):
+    """A ur5 joint swept over 576 deg in 3-5 points: steps of 192-288 deg alias the wrapped
+    angle increments; the axis must still point along the joint's positive sense, the
+    reading scale be 1 and the reading residuals vanish."""
+    from probcal.classic.cpa import fit_circle
+    q = np.array(readings)
+    R = pose_to_transform([0.3, -0.1, 0.2], [0.4, 0.2, -0.7])[:3, :3]      # axis = R e_z
+    pts = 0.2 * np.stack([np.cos(sign * q), np.sin(sign * q), np.zeros_like(q)], 1) @ R.T
+    fit = fit_circle(pts + [1.0, 2.0, 0.5], q, point_sigma=1e-5, joint="j")
+    assert fit.direction @ (sign * R[:, 2]) == pytest.approx(1.0, abs=1e-9)
+    assert fit.scale == pytest.approx(1.0, abs=1e-9)
+    assert np.max(np.abs(fit.reading_residuals)) < 1e-9
+
+
+def test_cpa_home_readings_of_many_sweeps_within_the_tolerance_of_their_mean():
+    """iiwa14 seed 16 (ideal): the stationary j2 reads 1.80233 in one sweep and 1.80255 in
+    another; a range test at 6 sigma refused it (about 1 seed in 200)."""
+    from probcal.arms import builtin_arm
+    from probcal.simulate import simulate
+    ds = simulate(builtin_arm("iiwa14"), ["cpa"], "ideal", 16)
+    r = cpa_calibrate(ds)
+    assert len(r.fits) == 7

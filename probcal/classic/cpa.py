@@ -292,15 +292,26 @@ def fit_circle(points, readings, *, point_sigma: float | None = None,
     centre = centroid + c2 @ basis[:2]
     d = points - centre
     ang = np.arctan2(d @ basis[1], d @ basis[0])
-    # Sign by the right-hand rule: angle increments against reading increments.
+    # Sign by the right-hand rule: angle increments against reading increments. Steps of
+    # half a turn or more between sorted readings alias the wrapped increments; then the
+    # sign whose angles follow the readings (the larger resultant of ang - q) wins.
     order = np.argsort(readings, kind="stable")
-    dphi = _wrap(np.diff(ang[order]))
     dq = np.diff(readings[order])
-    if dphi @ dq < 0.0:
+    big_steps = bool(np.any(dq >= np.pi))
+    if big_steps:
+        flip = abs(np.mean(np.exp(-1j * ang - 1j * readings))) > \
+            abs(np.mean(np.exp(1j * ang - 1j * readings)))
+    else:
+        flip = _wrap(np.diff(ang[order])) @ dq < 0.0
+    if flip:
         basis = np.stack([basis[0], -basis[1], -basis[2]])
         ang = -ang
     unwrapped = np.empty_like(ang)
-    unwrapped[order] = np.unwrap(ang[order])
+    if big_steps:              # unwrap against the readings, not point to point
+        mid = float(np.angle(np.mean(np.exp(1j * (ang - readings)))))
+        unwrapped = readings + mid + _wrap(ang - readings - mid)
+    else:
+        unwrapped[order] = np.unwrap(ang[order])
     scale = _reading_fit(unwrapped, readings)
     phase = float(np.angle(np.mean(np.exp(1j * (ang - readings)))))
     reading_res = _wrap(ang - readings - phase)
@@ -447,7 +458,9 @@ def reading_tolerance(arm: Arm, sensors, tol) -> np.ndarray:
 
 
 def _home_configuration(df, arm: Arm, tol: np.ndarray, file) -> np.ndarray:
-    """The common home: each joint's reading in the sweeps where it does not move."""
+    """The common home: each joint's reading in the sweeps where it does not move (the
+    mean; every reading must lie within ``tol`` of it: a range test would refuse noisy
+    readings of many sweeps by chance)."""
     names = arm.joint_names
     values = {n: [] for n in names}
     for sweep, g in df.groupby("sweep", sort=False):
@@ -455,7 +468,7 @@ def _home_configuration(df, arm: Arm, tol: np.ndarray, file) -> np.ndarray:
             if n == sweep:
                 continue
             col = g[n].to_numpy(dtype=float)
-            if np.ptp(col) > tol[arm.joint_index(n)]:
+            if np.max(np.abs(col - col.mean())) > tol[arm.joint_index(n)]:
                 raise CalibrationError(file, f"sweep {sweep}: joint {n} moves by "
                                        f"{np.ptp(col):.3g} within the sweep; only the swept "
                                        f"joint may move")
@@ -467,7 +480,7 @@ def _home_configuration(df, arm: Arm, tol: np.ndarray, file) -> np.ndarray:
             q[i] = float(df.loc[df["sweep"] == n, n].iloc[0])
             continue
         v = np.array([x for _, x in vals])
-        if np.ptp(v) > tol[i]:
+        if np.max(np.abs(v - v.mean())) > tol[i]:
             lo, hi = vals[int(np.argmin(v))], vals[int(np.argmax(v))]
             raise CalibrationError(
                 file, f"sweeps have different home configurations (joint {n} is {lo[1]:.6g} "
@@ -482,9 +495,9 @@ def cpa_calibrate(dataset, template_arm: Arm | None = None, *,
                   point_sigma: float | None = None, **lines_kw) -> CPAResult:
     """Closed-form CPA on ``dataset.circles``: every joint's axis, then DH by lines_to_arm.
 
-    Every joint must have a sweep; every sweep must share one home configuration (the
-    stationary joints' readings agree within ``home_tol`` (scalar or (n,), rad or m; default
-    1e-6 + 6 joint sigmas)
+    Every joint must have a sweep; every sweep must share one home configuration (each
+    stationary joint's readings lie within ``home_tol`` of their mean (scalar or (n,), rad
+    or m; default 1e-6 + 6 joint sigmas))
     and one tracker. Several markers on one sweep are fitted separately and combined
     (:func:`combine_axes`). ``point_sigma`` (m) defaults to the dataset's circles
     ``position_sigma``. ``template_arm`` (default: the dataset's nominal arm) supplies
