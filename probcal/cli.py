@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from probcal.errors import ProbcalError
@@ -38,6 +39,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_NEGATIVE = re.compile(r"^-\.?\d")
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--opt -0.05,0,0.1`` -> ``--opt=-0.05,0,0.1``: argparse reads a value that starts
+    with '-' and is not a plain number (a list, a range such as ``-1:3``) as an option."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if (a.startswith("--") and "=" not in a and i + 1 < len(argv)
+                and _NEGATIVE.match(argv[i + 1])):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     # probcal's linear algebra is many small dense problems: BLAS threads only contend
     # (measured 30x slower under load). Respect a user's explicit setting.
@@ -45,7 +65,8 @@ def main(argv=None) -> int:
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None
+                                                        else argv)))
     try:
         return int(args.func(args) or 0)
     except ProbcalError as e:

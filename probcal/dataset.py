@@ -191,10 +191,23 @@ def read_yaml(file: str | Path) -> Any:
     return data
 
 
+def _regular_target(path: Path) -> Path:
+    """Where an atomic write of ``path`` lands: a symbolic link's target (the link stays),
+    else ``path``; a DatasetError when that is something other than a regular file (a
+    named pipe or a device would be replaced by the rename, not written)."""
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    if path.exists() and not path.is_file() and not path.is_dir():
+        raise DatasetError(path, "is not a regular file (a pipe, socket or device); write "
+                                 "to a file")
+    return path
+
+
 def write_text_atomic(path: str | Path, text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` (UTF-8 unless told, ``\n`` line ends) next to ``path`` and rename it
-    into place: readers see the old or the new file, never a partial one."""
-    path = Path(path)
+    into place: readers see the old or the new file, never a partial one. A symbolic link
+    is written through (its target replaced); a pipe or device is refused."""
+    path = _regular_target(Path(path))
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:12]}")
     try:
         with open(tmp, "w", encoding=encoding, newline="\n") as f:
@@ -264,9 +277,13 @@ def check_file_target(path: str | Path, option: str = "--out") -> None:
     """Raise DatasetError unless a file can be written at ``path``: not a folder, and the
     nearest existing parent a folder, not a file."""
     path = Path(path)
-    if path.is_dir():
-        raise DatasetError(path, f"{option} is a directory; give a file name")
-    _check_parents(path, option)
+    try:
+        if path.is_dir():
+            raise DatasetError(path, f"{option} is a directory; give a file name")
+        _regular_target(path)
+        _check_parents(path, option)
+    except OSError as e:                          # a name too long, for example
+        raise DatasetError(path, f"{option}: {e.strerror or e}") from None
 
 
 def check_figure_folder(path: str | Path, option: str = "--png") -> None:

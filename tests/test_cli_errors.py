@@ -196,3 +196,47 @@ def test_a_result_given_as_the_dataset_says_so(folders, capsys):
 def test_evaluate_with_the_arguments_swapped_says_so(folders, capsys):
     assert run(["evaluate", str(folders / "D"), str(folders / "R")]) == 2
     one_line_error(capsys, "the order is probcal evaluate RESULT DATASET")
+
+
+def test_output_files_through_links_and_never_over_pipes_or_long_names(tmp_path, capsys):
+    """An atomic write renames a temporary file over the target: through a symbolic link
+    it must replace the link's target (the link stays), and a named pipe or a name too
+    long for the file system is one line, not a replaced pipe or a traceback."""
+    import os
+    target, link = tmp_path / "target.csv", tmp_path / "link.csv"
+    target.write_text("old\n")
+    link.symlink_to(target.name)
+    base = ["design", "--arm", "sarcos5", "--poses", "10", "--candidates", "200", "--out"]
+    assert main(base + [str(link)]) == 0
+    assert link.is_symlink() and target.read_text().startswith("pose,")
+    fifo = tmp_path / "fifo.csv"
+    os.mkfifo(fifo)
+    assert main(base + [str(fifo)]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+    assert fifo.is_fifo()
+    assert main(base + [str(tmp_path / ("x" * 300 + ".csv"))]) == 2
+    err = capsys.readouterr().err
+    assert "too long" in err and "Traceback" not in err
+
+
+def test_negative_number_lists_as_option_values(tmp_path, capsys):
+    """argparse reads '-0.05,0,0.1' as an option; --marker -0.05,0,0.1 must still work, and
+    --seeds -1:3 reach the seeds check."""
+    assert main(["design", "--arm", "sarcos5", "--poses", "10", "--candidates", "200",
+                 "--marker", "-0.05,0,0.1", "--out", str(tmp_path / "o.csv")]) == 0
+    assert main(["batch", "simulate", "--arm", "sarcos5", "--seeds", "-1:3", "--out",
+                 str(tmp_path / "mc")]) == 2
+    assert "seeds must be >= 0" in capsys.readouterr().err
+
+
+def test_design_says_when_arm_yaml_gives_no_joint_limits(tmp_path, capsys):
+    (tmp_path / "arm.yaml").write_text(
+        "name: r3\nunits: {length: m, angle: deg}\njoints:\n"
+        "  - {name: j1, type: revolute, a: 0.3, d: 0.1, alpha: 90, theta_offset: 0}\n"
+        "  - {name: j2, type: revolute, a: 0.3, d: 0.0, alpha: 0, theta_offset: 0, "
+        "limits: [-90, 90]}\n"
+        "  - {name: j3, type: revolute, a: 0.2, d: 0.05, alpha: -90, theta_offset: 0}\n")
+    assert main(["design", "--arm", str(tmp_path / "arm.yaml"), "--poses", "12",
+                 "--candidates", "300", "--out", str(tmp_path / "o.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "no limits for j1, j3" in out

@@ -92,4 +92,9 @@ def run(args) -> int:
     print(f"{label:24s}" + "".join(f"{med[k]:12.4g}" for k in INDICES))
     print(f"{'random (best)':24s}" + "".join(f"{best[k]:12.4g}" for k in INDICES))
     print(f"wrote {args.out}")
+    unlimited = [j.name for j in arm.joints if j.limits is None]
+    if unlimited:
+        print(f"note: arm.yaml gives no limits for {', '.join(unlimited)}: the candidates "
+              f"span +-180 deg (revolute) or 0 to 0.5 m (prismatic) there; add limits: "
+              f"[low, high] to keep the plan inside the robot's range")
     return 0
