@@ -123,22 +123,30 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     return result
 
 
-def _deflection_model(dataset, meas, init, joints, gravity, start):
-    """The Deflection of ``joints`` (names) at the load point of the starting markers, its
-    terms the poses cannot determine held at 0, or a CalibrationError naming a joint none
-    of whose terms they determine."""
-    file = None if dataset.path is None else dataset.path / "poses.csv"
+def starting_deflection(dataset, meas, init, joints: tuple, gravity=None):
+    """(Deflection of the joint indices ``joints`` with the load at the starting markers'
+    centroid, its regressor D over the open-loop poses at the starting arm); a
+    CalibrationError when the measurements have no open-loop poses."""
     if not meas.pose_batches:
         raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
                                              "open-loop poses: it needs the open-loop method"
                                + (" (--methods leaves it out)" if dataset.poses is not None
                                   else " (poses.csv)"))
-    idx = deflection_joints(dataset.arm, joints, file=dataset.path)
-    points = [init.markers[m][:3, 3] for _, m, b, _ in meas.pose_batches]
-    model = Deflection(joints=idx, load_point=np.mean(points, axis=0),
+    points = [init.markers[m][:3, 3] for _, m, _, _ in meas.pose_batches]
+    model = Deflection(joints=joints, load_point=np.mean(points, axis=0),
                        gravity=DOWN if gravity is None else gravity)
     q = np.vstack([b.q for _, _, b, _ in meas.pose_batches])
-    model = with_determined_terms(model, init.arm, model.regressor(init.arm, q), file)
+    return model, model.regressor(init.arm, q)
+
+
+def _deflection_model(dataset, meas, init, joints, gravity, start):
+    """The Deflection of ``joints`` (names) at the load point of the starting markers, its
+    terms the poses cannot determine held at 0, or a CalibrationError naming a joint none
+    of whose terms they determine."""
+    file = None if dataset.path is None else dataset.path / "poses.csv"
+    idx = deflection_joints(dataset.arm, joints, file=dataset.path)
+    model, D = starting_deflection(dataset, meas, init, idx, gravity)
+    model = with_determined_terms(model, init.arm, D, file)
     old = getattr(start, "deflection", None) if start is not None else None
     if old is not None and old.joints == model.joints and \
             np.allclose(old.gravity, model.gravity) and np.array_equal(old.free, model.free):

@@ -586,29 +586,18 @@ def deflection_candidates(dataset: Dataset, methods=None, **kwargs) -> list[str]
     """Revolute joints whose compliance or backlash the training poses determine
     (probcal.model.deflection.undetermined at the nominal, frames from a plain
     registration; a term they do not determine is held at 0 in the fits)."""
-    from probcal.model.deflection import Deflection, undetermined
+    from probcal.calibration import starting_deflection
+    from probcal.model.deflection import undetermined
     from probcal.problem import initial_values, measurements
 
     meas = measurements(dataset, methods)
-    if not meas.pose_batches:
-        raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
-                                             "open-loop poses: it needs the open-loop method"
-                               + (" (--methods leaves it out)" if dataset.poses is not None
-                                  else " (poses.csv)"))
-    init = initial_values(dataset, meas)
+    init = initial_values(dataset, meas) if meas.pose_batches else None
     arm = dataset.arm
-    load = np.mean([init.markers[m][:3, 3] for _, m, _, _ in meas.pose_batches], axis=0)
-    gravity = kwargs.get("gravity")
-    q = np.vstack([b.q for _, _, b, _ in meas.pose_batches])
-    out = []
-    for j, joint in enumerate(arm.joints):
-        if joint.type != "revolute":
-            continue
-        model = Deflection(joints=(j,), load_point=load,
-                           **({} if gravity is None else {"gravity": gravity}))
-        if len(undetermined(model, arm, model.regressor(arm, q))) < 2:
-            out.append(joint.name)
-    return out
+    revolute = tuple(j for j, joint in enumerate(arm.joints) if joint.type == "revolute")
+    model, D = starting_deflection(dataset, meas, init, revolute, kwargs.get("gravity"))
+    bad = undetermined(model, arm, D)                 # term index -> why
+    return [arm.joints[j].name for i, j in enumerate(model.joints)
+            if not (2 * i in bad and 2 * i + 1 in bad)]
 
 
 def select_deflection(dataset: Dataset, rung: Candidate, methods=None, *,

@@ -62,9 +62,8 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
             lines.append(f"  deflection {name}: held at 0 (not determined by these poses)")
             continue
         scale = units.scale(r["kind"])
-        unit = (f"{units.angle}/{units.length}" if r["kind"] == "compliance" else units.angle)
         lines.append(f"  deflection {name}: {r['estimate'] / scale:.4g} +/- "
-                     f"{r['std'] / scale:.2g} {unit}")
+                     f"{r['std'] / scale:.2g} {units.name(r['kind'])}")
     if fit.get("wrench_span"):
         lines.append(f"  JMM wrench span {fit['wrench_span']}")
     if fit.get("noise_scale"):

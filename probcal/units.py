@@ -47,6 +47,11 @@ class Units:
         return {"length": self.length_scale, "angle": self.angle_scale,
                 "compliance": self.angle_scale / self.length_scale, "none": 1.0}[kind]
 
+    def name(self, kind: str) -> str:
+        """The unit of a quantity kind as printed: 'mm', 'deg', 'deg/mm' (compliance), ''."""
+        return {"length": self.length, "angle": self.angle,
+                "compliance": f"{self.angle}/{self.length}", "none": ""}[kind]
+
     def to_dict(self) -> dict:
         return {"length": self.length, "angle": self.angle}
 

@@ -119,9 +119,7 @@ def _parameter_table(res: dict, fit: dict) -> pd.DataFrame:
             groups.append("frame")
     p.insert(1, "group", groups)
     p.insert(2, "kind", kinds)
-    p.insert(3, "unit", [units.length if k == "length" else
-                         f"{units.angle}/{units.length}" if k == "compliance" else units.angle
-                         for k in kinds])
+    p.insert(3, "unit", [units.name(k) for k in kinds])
     p["identifiable"] = p["identifiable"].astype(str).str.lower().isin(("true", "1"))
     p["change"] = _wrap(p["estimate"] - p["nominal"], kinds, units)
     combined = set(fit.get("combined", []) or [])
