@@ -164,8 +164,9 @@ def _deflection_at_estimate(meas, init, result, kwargs):
     """Solve again with the deflection regressor at the estimate: the calibrated arm and
     the load point at the centroid of the estimated markers (the first solve took both at
     the start; evaluation uses the estimate), until the load point settles. The same
-    parameters are estimated; the first solve's identifiability and 'before' statistics
-    are kept. Returns the measurements and initial values of the last solve too."""
+    parameters are estimated, and the first solve's identifiability is kept (calibrate
+    keeps its 'before' statistics). Returns the measurements and initial values of the
+    last solve too."""
     t0 = time.perf_counter()
     first = result
     markers = [m for _, m, _, _ in meas.pose_batches]
@@ -181,8 +182,6 @@ def _deflection_at_estimate(meas, init, result, kwargs):
     if result is first:
         return meas, init, result
     fit = result.fit
-    for key in ("chi2_measurements_before", "position_rms_before"):
-        fit[key] = first.fit[key]
     fit["iterations"] = int(first.fit["iterations"] + fit["iterations"])
     if "reidentified" in first.fit:
         fit["reidentified"] = first.fit["reidentified"]

@@ -136,6 +136,16 @@ class Candidate:
         return (f"prior {length / units.length_scale:.4g} {units.length} / "
                 f"{angle / units.angle_scale:.4g} {units.angle}")
 
+    def fit_entry(self, units: Units, variance_factor: float) -> dict:
+        """fit.yaml's ``model`` mapping of a fit with this candidate (its prior scaled by
+        ``variance_factor``), lengths and angles in ``units``."""
+        info = {"name": self.rung, "label": self.label(units)}
+        if self.tolerance is not None:
+            info["tolerance"] = {"length": self.tolerance[0] / units.length_scale,
+                                 "angle": self.tolerance[1] / units.angle_scale}
+            info["variance_factor"] = variance_factor
+        return info
+
 
 def candidates(rungs=RUNGS, tolerances=DEFAULT_TOLERANCES) -> list[Candidate]:
     """The ladder in order; ``prior`` expands to one candidate per tolerance."""
@@ -410,12 +420,7 @@ def calibrate_model(dataset: Dataset, model: str = "full", methods=None, *,
             s0 = variance_factor(full)
             vf = s0 if np.isfinite(s0) and s0 > 1.0 else 1.0
         result = fit_candidate(dataset, chosen, methods, variance_factor=vf, **kwargs)
-    info = {"name": chosen.rung, "label": chosen.label(units)}
-    if chosen.tolerance is not None:
-        info["tolerance"] = {"length": chosen.tolerance[0] / units.length_scale,
-                             "angle": chosen.tolerance[1] / units.angle_scale}
-        info["variance_factor"] = vf
-    result.fit["model"] = info
+    result.fit["model"] = chosen.fit_entry(units, vf)
     if selection is not None:
         result.fit["model_selection"] = selection.to_dict(units)
     # "total": the chosen model's own calibration; "with_selection": everything above
@@ -626,12 +631,7 @@ def select_deflection(dataset: Dataset, rung: Candidate, methods=None, *,
                            DEFAULT_TOLERANCES[:1], flange_start=base.get("fit"),
                            deflection=list(joints) or None, **kwargs)
         fit = sel.fits[sel.chosen]
-        info = {"name": rung.rung, "label": rung.label(units)}
-        if rung.tolerance is not None:
-            info["tolerance"] = {"length": rung.tolerance[0] / units.length_scale,
-                                 "angle": rung.tolerance[1] / units.angle_scale}
-            info["variance_factor"] = sel.variance_factor
-        fit.fit["model"] = info
+        fit.fit["model"] = rung.fit_entry(units, sel.variance_factor)
         return float(sel.table["score_rmse"].iloc[0]), fit
 
     chosen: list[str] = []

@@ -167,17 +167,18 @@ def with_determined_terms(model: Deflection, arm: Arm, D: np.ndarray, file=None)
                    held={names[k]: msg for k, msg in bad.items()})
 
 
-def deflection_joints(arm: Arm, names, file=None) -> tuple:
-    """Joint indices for ``names`` (revolute joints of ``arm``), in chain order."""
+def deflection_joints(arm: Arm, names, file=None, what: str = "--deflection") -> tuple:
+    """Joint indices for ``names`` (revolute joints of ``arm``), in chain order; errors
+    name the option ``what``."""
     from probcal.errors import CalibrationError
     out = []
     for name in names:
         if name not in arm.joint_names:
-            raise CalibrationError(file, f"--deflection names {name!r}, not a joint of "
+            raise CalibrationError(file, f"{what} names {name!r}, not a joint of "
                                          f"{arm.name} ({', '.join(arm.joint_names)})")
         j = arm.joint_index(name)
         if not arm.joints[j].type == "revolute":
-            raise CalibrationError(file, f"--deflection: {name} is {arm.joints[j].type}; "
+            raise CalibrationError(file, f"{what}: {name} is {arm.joints[j].type}; "
                                          f"only revolute joints deflect in this model")
         out.append(j)
     return tuple(sorted(set(out)))

@@ -258,8 +258,8 @@ def _tool_deflection(arm: Arm, terms, markers: dict):
     when there are none."""
     if not terms:
         return None
-    from probcal.model.deflection import Deflection
-    values, joints = {}, []
+    from probcal.model.deflection import Deflection, deflection_joints
+    values = {}
     for entry in terms:
         try:
             name, c, b = entry
@@ -267,18 +267,11 @@ def _tool_deflection(arm: Arm, terms, markers: dict):
         except (TypeError, ValueError):
             raise ProbcalError(None, f"simulate: tool_deflection entries are (joint, "
                                      f"compliance, backlash), got {entry!r}") from None
-        if name not in arm.joint_names:
-            raise ProbcalError(None, f"simulate: tool_deflection names {name!r}, not a joint "
-                                     f"of {arm.name} ({', '.join(arm.joint_names)})")
-        j = arm.joint_index(name)
-        if arm.joints[j].type != "revolute":
-            raise ProbcalError(None, f"simulate: tool_deflection: {name} is "
-                                     f"{arm.joints[j].type}; only revolute joints deflect")
+        j, = deflection_joints(arm, [name], what="simulate: tool_deflection")
         if not (np.isfinite(c) and np.isfinite(b)):
             raise ProbcalError(None, f"simulate: tool_deflection of {name} must be finite")
-        joints.append(j)
         values[j] = (c, b)
-    order = sorted(set(joints))
+    order = sorted(values)
     load = np.mean([T[:3, 3] for T in markers.values()], axis=0)
     return Deflection(joints=tuple(order), load_point=load,
                       values=np.concatenate([values[j] for j in order]))
