@@ -60,7 +60,8 @@ RESULT_FILES = ("arm.yaml", "frames.yaml", "parameters.csv", "covariance.csv",
                 "residuals.csv", "fit.yaml")
 FIT_COLUMNS = ["methods", "chi2", "dof", "p_value", "n_estimated", "n_held", "seconds"]
 SCORE_COLUMNS = ["nees", "nees_dof", "within_1sigma", "within_2sigma", "psi_l", "psi_a"]
-CALIBRATE_COLUMNS = ["dataset", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS, "source"]
+CALIBRATE_COLUMNS = ["dataset", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS, "source",
+                     "model", "deflection"]
 SIMULATE_BASE_COLUMNS = ["seed", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS]
 
 
@@ -104,6 +105,7 @@ class SummaryLog:
         self.columns = list(columns)
         self.key = self.columns[0]
         self.dropped = 0                      # lines dropped by the last open()
+        self.upgraded = False                 # its header lacked trailing columns
         self._file = None
 
     def open(self) -> dict[str, dict]:
@@ -120,7 +122,12 @@ class SummaryLog:
         lines = list(csv.reader(io.StringIO(text)))
         if not lines:
             return {}
-        if lines[0] != self.columns:
+        self.upgraded = lines[0] != self.columns and \
+            self.columns[:len(lines[0])] == lines[0]      # an older probcal's fewer columns
+        if self.upgraded:
+            lines = [f + [""] * (len(self.columns) - len(lines[0])) if len(f) == len(lines[0])
+                     else f for f in lines]
+        elif lines[0] != self.columns:
             raise ProbcalError(self.path, f"is not the summary of this kind of batch (its "
                                           f"columns are {', '.join(lines[0][:6])}, ...; "
                                           f"expected {', '.join(self.columns[:6])}, ...); "
@@ -202,14 +209,18 @@ def is_complete_result(path: str | Path) -> bool:
 
 
 def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=None,
-                      robust_k=None, max_iterations: int = 100) -> dict:
+                      robust_k=None, max_iterations: int = 100,
+                      choices: dict | None = None) -> dict:
     """Load, calibrate, write (when ``out``) and score one dataset: a summary row.
 
-    Never raises: a failure is a row with status ``error`` and a one-line message. NEES
-    and psi are filled when the dataset has ``truth/arm.yaml``.
+    ``choices``: the command line's texts of the modelling choices (:func:`choice_texts`),
+    read in this dataset's units and made by cross-validation on it
+    (:func:`probcal.choices.calibrate_with`). Never raises: a failure is a row with status
+    ``error`` and a one-line message. NEES and psi are filled when the dataset has
+    ``truth/arm.yaml``.
     """
     from probcal.analysis.consistency import trial_scores
-    from probcal.calibration import calibrate
+    from probcal.choices import calibrate_with
     from probcal.dataset import load
     from probcal.results import write_result
 
@@ -218,11 +229,17 @@ def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=Non
            "methods": "+".join(methods) if methods else None}
     try:
         ds = load(dataset)
-        result = calibrate(ds, methods, robust=robust, robust_k=robust_k,
-                           max_iterations=max_iterations)
+        outcome = calibrate_with(ds, read_choices(choices or {}, ds.arm.units), methods,
+                                 robust=robust, robust_k=robust_k,
+                                 max_iterations=max_iterations)
+        result = outcome.result
         if out is not None:
             write_result(result, out)
         row.update(_fit_fields(result))
+        row["model"] = (result.fit.get("model") or {}).get("label", "full")
+        if result.deflection is not None:
+            row["deflection"] = "+".join(result.arm.joints[j].name
+                                         for j in result.deflection.joints)
         if ds.truth_arm is not None:
             scores = trial_scores(result.parameters, result.covariance, ds.truth_arm, result.arm)
             row.update({k: scores[k] for k in SCORE_COLUMNS})
@@ -231,6 +248,46 @@ def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=Non
         row.update(status="error", error=_message(e))
     row["seconds"] = time.perf_counter() - t0
     return row
+
+
+#: batch calibrate's modelling choices: option -> default (texts, as on the command line)
+CHOICE_TEXTS = {"model": "full", "prior": None, "joint_sigma": None, "deflection": None,
+                "gravity": None, "folds": None, "predictive_cv": False}
+
+
+def choice_texts(**given) -> dict:
+    """The choices that differ from :data:`CHOICE_TEXTS`' defaults (what batch.yaml
+    records), their syntax and combination checked now, not once per dataset (a bare
+    number's unit is each dataset's)."""
+    unknown = sorted(set(given) - set(CHOICE_TEXTS))
+    if unknown:
+        raise ProbcalError(None, f"unknown choices {unknown} (known: "
+                                 f"{', '.join(CHOICE_TEXTS)})")
+    out = {k: v for k, v in given.items() if v is not None and v != CHOICE_TEXTS[k]}
+    from probcal.units import SI
+    choices = read_choices(out, SI)
+    choices.check()
+    if "folds" in out and not choices.selecting:
+        raise ProbcalError(None, "--folds has no effect here: it is the cross-validation of "
+                                 "--model auto|prior, --joint-sigma auto, --deflection auto "
+                                 "or --predictive-cv")
+    return out
+
+
+def read_choices(texts: dict, units):
+    """:class:`probcal.choices.Choices` from :func:`choice_texts`' mapping, bare numbers
+    in ``units``."""
+    from probcal import choices as ch
+    t = {**CHOICE_TEXTS, **texts}
+    return ch.Choices(
+        model=t["model"],
+        prior=None if t["prior"] is None else ch.parse_prior(t["prior"], units),
+        joint_sigma=None if t["joint_sigma"] is None else
+        ch.parse_joint_sigma(t["joint_sigma"], units),
+        deflection=None if t["deflection"] is None else ch.parse_deflection(t["deflection"]),
+        gravity=None if t["gravity"] is None else ch.parse_gravity(t["gravity"]),
+        folds=5 if t["folds"] is None else int(t["folds"]),
+        predictive_cv=bool(t["predictive_cv"]))
 
 
 def simulate_trial(seed: int, *, arm: Arm, methods, profile: str = "ideal",
@@ -508,7 +565,7 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
                 if (r["status"] == "ok" or (r["status"] == "error" and not retry_errors))
                 and complete(k, r)}
         kept = [r for k, r in rows.items() if k in done or k not in set(keys)]
-        if log.dropped or len(kept) != len(rows) or not log.path.exists():
+        if log.dropped or log.upgraded or len(kept) != len(rows) or not log.path.exists():
             log.keep(kept)
         run_keys = [k for k in keys if k not in done]
         n_ok = n_err = 0
@@ -590,11 +647,15 @@ def dataset_names(datasets: Sequence[str | Path]) -> dict[str, Path]:
 
 def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=None,
                     robust: str | None = None, robust_k: float | None = None,
-                    max_iterations: int = 100, scheduler: str | None = None,
+                    max_iterations: int = 100, choices: dict | None = None,
+                    scheduler: str | None = None,
                     workers: int | None = None, chunk: int | None = 1,
                     retry_errors: bool = True, progress: bool = True) -> BatchReport:
     """Calibrate every dataset folder into ``out/<folder name>``; summary in
-    ``out/summary.csv`` (columns :data:`CALIBRATE_COLUMNS`). See the module doc."""
+    ``out/summary.csv`` (columns :data:`CALIBRATE_COLUMNS`). ``choices``: the modelling
+    choices as the command line's texts (keys of :data:`CHOICE_TEXTS`: model, prior,
+    joint_sigma, deflection, gravity, folds, predictive_cv), each made on every dataset
+    by cross-validation over its poses. See the module doc."""
     out = Path(out)
     names = dataset_names(datasets)
     methods = list(methods) if methods else None
@@ -603,10 +664,13 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     if unknown:                      # before the folder records them as its settings
         raise ProbcalError(None, f"unknown method {', '.join(map(repr, unknown))} (use any "
                                  f"of {', '.join(METHODS)})")
+    choices = choice_texts(**(choices or {}))
     settings = {"methods": methods, "robust": robust, "robust_k": robust_k,
                 "max_iterations": int(max_iterations)}
+    if choices:                      # absent when none: older batch folders still match
+        settings["choices"] = choices
     kwargs = {"methods": methods, "robust": robust, "robust_k": robust_k,
-              "max_iterations": int(max_iterations)}
+              "max_iterations": int(max_iterations), "choices": choices}
 
     def todo(name):
         return str(names[name]), {"out": str((out / name).resolve()), **kwargs}

@@ -14,6 +14,10 @@ method's own data best is the start.
 """
 from __future__ import annotations
 
+import copy
+import hashlib
+from collections import OrderedDict
+
 import numpy as np
 
 from probcal.classic.cpa import fit_sweep
@@ -125,7 +129,59 @@ def register_lines(dirs_a, points_a, dirs_b, points_b, prismatic=None) -> np.nda
     return make_transform(R, t)
 
 
+#: starting values of the last few distinct inputs (model selection fits one dataset many
+#: times: every candidate, joint sigma and deflection starts from the same registration)
+_STARTS: OrderedDict = OrderedDict()
+_STARTS_KEPT = 8
+
+
 def initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
+    """Starting values of every variable (module docstring); a copy of the stored ones
+    when the arm, the guesses and the measured values are those of a recent call (the
+    start does not depend on the noise, except the wrench directions' threshold, which
+    is part of the key)."""
+    key = _start_key(dataset, meas)
+    if key in _STARTS:
+        _STARTS.move_to_end(key)
+    else:
+        _STARTS[key] = _initial_values(dataset, meas)
+        while len(_STARTS) > _STARTS_KEPT:
+            _STARTS.popitem(last=False)
+    return copy.deepcopy(_STARTS[key])
+
+
+def _start_key(dataset: Dataset, meas: Measurements) -> bytes:
+    """A digest of everything :func:`_initial_values` reads."""
+    h = hashlib.blake2b(digest_size=20)
+
+    def add(*items):
+        for x in items:
+            if isinstance(x, np.ndarray):
+                h.update(repr((x.dtype.str, x.shape)).encode())
+                h.update(np.ascontiguousarray(x).tobytes())
+            else:
+                h.update(repr(x).encode())
+            h.update(b"|")
+
+    arm = meas.arm
+    add(str(dataset.path), [(j.name, j.type, j.fields) for j in arm.joints], arm.params)
+    guess = dataset.frames
+    for group in (guess.trackers, guess.markers):
+        for name in sorted(group):
+            add(name, np.asarray(group[name], dtype=float))
+    add("ft", None if guess.ft_sensor is None else np.asarray(guess.ft_sensor, dtype=float))
+    for tracker, marker, batch, _ in meas.pose_batches:
+        add("pose", tracker, marker, batch.q, batch.xyz,
+            None if batch.quat_R is None else batch.quat_R)
+    for name, tracker, j, pts, q_home in meas.sweeps:
+        add("sweep", name, tracker, j, pts.xyz, pts.readings, q_home)
+    if meas.wrench is not None:
+        batch, q0 = meas.wrench
+        add("wrench", batch.tau, batch.wrench, batch.wrench_sigma, batch.torque_sigma, q0)
+    return h.digest()
+
+
+def _initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
     arm = meas.arm
     trackers, markers = {}, {}
     guess = dataset.frames

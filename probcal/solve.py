@@ -153,7 +153,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     t_ident = time.perf_counter()
     problem = build(meas, init, ident.free, robust=robust, robust_k=robust_k,
                     dh_prior_sigma=dh_prior_sigma)
-    chi2_before, _ = residual_table(problem, problem.values)
+    chi2_before = chi2_per_method(problem, problem.values)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(1e-10)
@@ -389,6 +389,16 @@ def _nominal_frame(nominal_frames: dict, label: str) -> np.ndarray:
     else:
         T = nominal_frames.get("ft_sensor")
     return np.eye(4) if T is None else np.asarray(T, dtype=float)
+
+
+def chi2_per_method(problem: Problem, values) -> dict:
+    """Sum of squared whitened residuals of every measurement factor, per method (as
+    :func:`residual_table`, without the table)."""
+    chi2: dict = {}
+    for info in problem.factors:
+        r = np.asarray(problem.graph.at(info.index).unwhitenedError(values))
+        chi2[info.method] = chi2.get(info.method, 0.0) + float(r @ r)
+    return chi2
 
 
 def residual_table(problem: Problem, values) -> tuple[dict, pd.DataFrame]:

@@ -315,3 +315,61 @@ def test_batch_calibrate_names_failures_and_refuses_what_it_cannot_do(tmp_path, 
                  "--workers", "0"]) == 2
     err = capsys.readouterr().err
     assert "cannot create the batch folder" in err and "\n" not in err.strip()
+
+
+# --- modelling choices ----------------------------------------------------------------------
+def test_batch_calibrate_makes_each_choice_on_each_dataset_as_calibrate_does(tmp_path):
+    from probcal.choices import Choices, calibrate_with
+    from probcal.dataset import load
+    from probcal.results import load_result
+    data = make_datasets(tmp_path, 2, poses=30)
+    out = tmp_path / "R"
+    choices = {"model": "auto", "joint_sigma": "0.5mrad", "deflection": "j4", "folds": 3}
+    rep = batch_calibrate(data, out, workers=0, progress=False, choices=choices)
+    assert (rep.ok, rep.errors) == (2, 0)
+    df = rows_of(out).set_index("dataset")
+    assert list(df["deflection"]) == ["j4", "j4"]
+    for path in data:
+        direct = calibrate_with(load(path), Choices(model="auto", joint_sigma=5e-4,
+                                                    deflection=("j4",), folds=3)).result
+        batch = load_result(out / path.name)
+        assert df.loc[path.name, "model"] == direct.fit["model"]["label"]
+        assert batch["arm"].params == pytest.approx(direct.arm.params, abs=1e-12)
+        assert batch["fit"]["model_selection"]["criterion"] == "cross-validation"
+        assert batch["fit"]["joint_sigma"] == pytest.approx(
+            0.5e-3 / batch["arm"].units.angle_scale)
+        assert (out / path.name / "deflection.yaml").is_file()
+    settings = (out / "batch.yaml").read_text()
+    assert "choices" in settings and "joint_sigma: 0.5mrad" in settings
+
+
+def test_batch_calibrate_checks_its_choices_before_running(tmp_path):
+    data = make_datasets(tmp_path, 1, poses=20)
+    for choices, msg in (({"joint_sigma": "0.5furlong"}, "--joint-sigma"),
+                         ({"model": "flange", "prior": "1mm,0.5deg"}, "--prior has no effect"),
+                         ({"gravity": "0,0,-1"}, "--gravity has no effect"),
+                         ({"folds": 3}, "--folds has no effect"),
+                         ({"model": "best"}, "unknown model")):
+        with pytest.raises(ProbcalError, match=msg):
+            batch_calibrate(data, tmp_path / "R", workers=0, progress=False, choices=choices)
+        assert not (tmp_path / "R").exists()
+    r = subprocess.run([*PROBCAL, "batch", "calibrate", str(data[0]), "--out",
+                        str(tmp_path / "R"), "--workers", "0", "--joint-sigma", "-1"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "--joint-sigma must be positive" in r.stderr and not (tmp_path / "R").exists()
+
+
+def test_a_summary_of_an_older_probcal_is_upgraded_not_refused(tmp_path):
+    data = make_datasets(tmp_path, 2, poses=20)
+    out = tmp_path / "R"
+    batch_calibrate(data[:1], out, workers=0, progress=False)
+    old = CALIBRATE_COLUMNS[:CALIBRATE_COLUMNS.index("source") + 1]   # before model, deflection
+    df = read_summary(out)[old]
+    (out / SUMMARY).write_text(df.to_csv(index=False))
+    assert "choices" not in (out / "batch.yaml").read_text()   # no choices: as old folders
+    rep = batch_calibrate(data, out, workers=0, progress=False)
+    assert (rep.skipped, rep.ran) == (1, 1)                    # ds0 kept, ds1 run
+    again = read_summary(out)
+    assert list(again.columns) == CALIBRATE_COLUMNS
+    assert pd.isna(again["model"].iloc[0]) and again["model"].iloc[1] == "full"

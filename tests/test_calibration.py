@@ -239,3 +239,27 @@ def test_frames_yaml_guesses_start_the_fit_where_the_registration_cannot():
     assert np.allclose(start, initial_values(replace(ds, frames=Frames()), meas)
                        .trackers["tracker"])
     assert not np.allclose(start, np.eye(4), atol=1e-2)
+
+
+def test_starting_values_are_computed_once_per_input_and_handed_out_as_copies():
+    """Model selection starts every candidate from one registration: the second call
+    with the same measured values is a copy of the first (mutating it changes nothing),
+    and other values are a new start."""
+    from dataclasses import replace
+
+    from probcal import problem
+    from probcal.arms import builtin_arm
+    from probcal.simulate import simulate
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 3, poses=20)
+    meas = problem.measurements(ds)
+    first = problem.initial_values(ds, meas)
+    (tracker,) = first.trackers
+    first.trackers[tracker][0, 3] += 1.0                     # the caller's copy only
+    again = problem.initial_values(ds, problem.measurements(ds))
+    assert again.trackers[tracker][0, 3] == pytest.approx(first.trackers[tracker][0, 3] - 1.0)
+    fresh = problem._initial_values(ds, meas)
+    assert np.array_equal(again.trackers[tracker], fresh.trackers[tracker])
+    moved = replace(ds, poses=ds.poses.assign(x=ds.poses["x"] + 0.01))
+    shifted = problem.initial_values(moved, problem.measurements(moved))
+    assert shifted.trackers[tracker][0, 3] == pytest.approx(fresh.trackers[tracker][0, 3] + 0.01,
+                                                           abs=1e-9)

@@ -364,7 +364,7 @@ def test_predictive_variance_needs_the_tracker_poses_in_the_fit():
 
 
 def test_prior_tolerance_takes_units_or_the_arms():
-    from probcal.commands.calibrate_cmd import _tolerance
+    from probcal.choices import parse_prior as _tolerance
     from probcal.errors import ProbcalError
     from probcal.units import Units
     mm_deg = Units("mm", "deg")

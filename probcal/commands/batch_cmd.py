@@ -69,6 +69,21 @@ def register(sub) -> None:
     c.add_argument("datasets", nargs="+", metavar="DATASET", help="dataset folders (docs/format.md)")
     c.add_argument("--methods", help="comma-separated subset of open-loop,cpa,jmm "
                                      "(default: all present in each dataset)")
+    m = c.add_argument_group("modelling choices (as probcal calibrate; each made by "
+                             "cross-validation over every dataset's own poses, bare numbers "
+                             "in its units)")
+    m.add_argument("--model", choices=["auto", "frames", "offsets", "flange", "full", "prior"],
+                   default="full", help="DH parameters to estimate (default full)")
+    m.add_argument("--prior", metavar="LENGTH,ANGLE",
+                   help="tolerance prior on every DH parameter (e.g. 0.5mm,0.2deg)")
+    m.add_argument("--joint-sigma", metavar="SIGMA|auto",
+                   help="revolute joint-reading noise (e.g. 0.5mrad), or auto")
+    m.add_argument("--deflection", metavar="JOINTS|auto",
+                   help="joints whose compliance and backlash to estimate, or auto")
+    m.add_argument("--gravity", metavar="X,Y,Z", help="gravity in frame 0 for --deflection")
+    m.add_argument("--folds", type=int, help="cross-validation folds (default 5)")
+    m.add_argument("--predictive-cv", action="store_true",
+                   help="also measure the predictive variance factor by cross-validation")
     _common(c)
     c.set_defaults(func=run_calibrate)
 
@@ -109,8 +124,12 @@ def _finish(report, args) -> int:
 def run_calibrate(args) -> int:
     from probcal.batch import batch_calibrate
     methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+    choices = {"model": args.model, "prior": args.prior, "joint_sigma": args.joint_sigma,
+               "deflection": args.deflection, "gravity": args.gravity, "folds": args.folds,
+               "predictive_cv": args.predictive_cv}
     report = batch_calibrate(args.datasets, args.out, methods=methods, robust=args.robust,
                              robust_k=args.robust_k, max_iterations=args.max_iterations,
+                             choices=choices,
                              scheduler=args.scheduler, workers=args.workers,
                              chunk=args.chunk or 1, retry_errors=not args.keep_errors,
                              progress=not args.quiet)

@@ -75,38 +75,6 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def _tolerance(text, units):
-    """``--prior LENGTH,ANGLE`` (bare numbers in the arm's units, or with units:
-    ``1mm,0.5deg``) -> SI (length, angle)."""
-    from probcal.importers import parse_quantity
-
-    parts = str(text).split(",")
-    if len(parts) != 2:
-        raise ProbcalError(None, f"--prior must be LENGTH,ANGLE, got {text!r}")
-    try:
-        length = parse_quantity(parts[0], "length", units.length)
-        angle = parse_quantity(parts[1], "angle", units.angle)
-    except ProbcalError as e:
-        raise ProbcalError(None, f"--prior: {e.message}") from None
-    if not (length > 0 and angle > 0):
-        raise ProbcalError(None, f"--prior tolerances must be positive, got {text!r}")
-    return length, angle
-
-
-def _gravity(text) -> tuple:
-    """``--gravity X,Y,Z`` -> a direction (3 finite numbers, not all zero)."""
-    parts = str(text).split(",")
-    try:
-        g = [float(v) for v in parts]
-    except ValueError:
-        g = []
-    if len(g) != 3 or not all(abs(v) < float("inf") for v in g) or \
-            max(abs(v) for v in g) < 1e-300:
-        raise ProbcalError(None, f"--gravity must be three numbers X,Y,Z (a direction in "
-                                 f"frame 0, not zero), got {text!r}")
-    return tuple(g)
-
-
 def _folds(args) -> int:
     """The number of folds, refusing ``--folds`` where nothing is cross-validated."""
     if args.folds is None:
@@ -121,8 +89,8 @@ def _folds(args) -> int:
 
 
 def run(args) -> int:
-    from probcal import selection                 # the library, on use (fast --help)
-    from probcal.calibration import calibrate
+    from probcal import choices as ch              # the library, on use (fast --help)
+    from probcal import selection
     from probcal.dataset import NOT_A_RESULT, check_replaceable, load
     from probcal.results import write_result
     from probcal.summary import summary_text
@@ -130,10 +98,7 @@ def run(args) -> int:
     check_replaceable(args.out, foreign=NOT_A_RESULT)         # before the work, not after
     if args.robust_k is not None and args.robust is None:
         raise ProbcalError(None, "--robust-k needs --robust huber|cauchy")
-    if args.prior is not None and args.model in ("frames", "offsets", "flange"):
-        raise ProbcalError(None, f"--prior has no effect with --model {args.model} (it is a "
-                                 f"prior for --model full, the tolerance of prior and auto)")
-    args.folds = _folds(args)
+    folds = _folds(args)
     dataset = load(args.dataset)
     methods = None
     if args.methods is not None:
@@ -141,90 +106,30 @@ def run(args) -> int:
         if not methods:
             raise ProbcalError(None, "--methods names no method (use any of open-loop, cpa, "
                                      "jmm, comma-separated)")
-    prior = _tolerance(args.prior, dataset.arm.units) if args.prior else None
+    units = dataset.arm.units
+    choices = ch.Choices(
+        model=args.model,
+        prior=ch.parse_prior(args.prior, units) if args.prior else None,
+        joint_sigma=None if args.joint_sigma is None else
+        ch.parse_joint_sigma(args.joint_sigma, units),
+        deflection=None if args.deflection is None else ch.parse_deflection(args.deflection),
+        gravity=None if args.gravity is None else ch.parse_gravity(args.gravity),
+        folds=folds, predictive_cv=args.predictive_cv)
+    choices.check()                                  # before loading the validation data
     validation = load(args.validation) if args.validation else None
-    kwargs = dict(robust=args.robust, robust_k=args.robust_k,
-                  max_iterations=args.max_iterations, reweight=not args.no_reweight,
-                  wrench_span=not args.no_wrench_span)
-    auto_deflection = args.deflection is not None and args.deflection.strip() == "auto"
-    if args.gravity is not None and args.deflection is None:
-        raise ProbcalError(None, "--gravity has no effect without --deflection")
-    if args.deflection is not None:
-        if auto_deflection and prior is not None and args.model == "full":
-            raise ProbcalError(None, "--deflection auto cannot score the absolute --prior of "
-                                     "--model full; use --model prior --prior LENGTH,ANGLE")
-        if not auto_deflection:
-            names = [n.strip() for n in args.deflection.split(",") if n.strip()]
-            if not names:
-                raise ProbcalError(None, "--deflection names no joint (comma-separated "
-                                         "joint names, or auto)")
-            kwargs["deflection"] = names
-        if args.gravity is not None:
-            kwargs["gravity"] = _gravity(args.gravity)
-    sigma_info = None
-    if args.joint_sigma == "auto":
-        sigma, sigma_info = selection.select_joint_sigma(
-            dataset, methods, validation=validation, folds=args.folds, **kwargs)
-        dataset = selection.with_joint_sigma(dataset, sigma)
-    elif args.joint_sigma is not None:
-        from probcal.importers import parse_quantity
-        try:
-            sigma = parse_quantity(args.joint_sigma, "angle", dataset.arm.units.angle)
-        except ProbcalError as e:
-            raise ProbcalError(None, f"--joint-sigma: {e.message}") from None
-        if not sigma > 0:
-            raise ProbcalError(None, f"--joint-sigma must be positive, got {args.joint_sigma}")
-        dataset = selection.with_joint_sigma(dataset, sigma)
-    if args.predictive_cv and prior is not None and args.model == "full":
-        raise ProbcalError(None, "--predictive-cv cannot cross-validate the absolute --prior "
-                                 "of --model full; use --model prior --prior LENGTH,ANGLE")
-    chosen = None
-    if args.model == "full":
-        # the plain calibration (its --prior is an absolute prior, as before)
-        result = calibrate(dataset, methods, dh_prior_sigma=prior, **kwargs)
-    else:
-        result, chosen = selection.calibrate_model(
-            dataset, args.model, methods, tolerance=prior, validation=validation,
-            folds=args.folds,
-            tolerances=[prior] if prior is not None else selection.DEFAULT_TOLERANCES,
-            **kwargs)
-    deflection_info = None
-    if auto_deflection:
-        rung, _ = selection._candidate_of(result)
-        previous = result.fit
-        result, deflection_info = selection.select_deflection(
-            dataset, rung, methods, validation=validation, folds=args.folds, **kwargs)
-        if "model_selection" in previous:               # the rung chosen without deflection
-            result.fit["model_selection"] = previous["model_selection"]
-        result.fit["deflection_selection"] = deflection_info
-        seconds = result.fit["seconds"]
-        seconds["with_selection"] = previous["seconds"].get(
-            "with_selection", previous["seconds"]["total"]) + deflection_info["seconds"]
-        if result.deflection is not None:
-            kwargs["deflection"] = list(deflection_info["chosen"])
-    if validation is not None and (chosen is None or auto_deflection):
-        result.fit["validation"] = selection.validation_score(result, validation)
-    if args.joint_sigma is not None:
-        result.fit["joint_sigma"] = (dataset.sensors.joints["sigma"]
-                                     / dataset.arm.units.angle_scale)
-    if sigma_info is not None:
-        result.fit["joint_sigma_selection"] = sigma_info
-        seconds = result.fit["seconds"]                # the whole selection, both searches
-        seconds["with_selection"] = seconds.get("with_selection", seconds["total"]) + \
-            sigma_info["seconds"]
-    if args.predictive_cv:
-        result.fit["predictive_variance"] = selection.predictive_variance_factor(
-            dataset, result, methods, folds=args.folds, **kwargs)
+    outcome = ch.calibrate_with(dataset, choices, methods, validation=validation,
+                                robust=args.robust, robust_k=args.robust_k,
+                                max_iterations=args.max_iterations,
+                                reweight=not args.no_reweight,
+                                wrench_span=not args.no_wrench_span)
+    result = outcome.result
     write_result(result, args.out)
     if not args.quiet:
-        if sigma_info is not None:
-            print(selection.joint_sigma_text(sigma_info))
-        if chosen is not None:
-            print(chosen.text(dataset.arm.units))
-        if deflection_info is not None:
-            print(selection.deflection_text(deflection_info))
+        tables = outcome.tables(units)
+        if tables:
+            print(tables)
         print(summary_text(result, out=args.out))
-        print(selection.model_line(result, dataset.arm.units))
+        print(selection.model_line(result, units))
         if args.predictive_cv:
             print(selection.predictive_line(result.fit["predictive_variance"]))
     return 0

@@ -1,0 +1,221 @@
+"""A calibration with the user's modelling choices, each given or chosen on data not fitted.
+
+The choices, in the order they are made (``probcal calibrate`` and ``probcal batch
+calibrate`` both run this):
+
+1. the revolute joint-reading sigma: sensors.yaml's, a given one, or ``auto``
+   (:func:`probcal.selection.select_joint_sigma`, with the full model);
+2. the model rung: ``full`` (the plain calibration, its ``prior`` an absolute prior), a
+   given rung, or ``auto`` (:func:`probcal.selection.calibrate_model`);
+3. the deflecting joints: none, given names, or ``auto``
+   (:func:`probcal.selection.select_deflection`, with the rung of step 2);
+4. optionally the predictive check (:func:`probcal.selection.predictive_variance_factor`).
+
+"Data not fitted" is a validation dataset when one is given, else K-fold
+cross-validation over the training poses. Angles and lengths are SI here; the ``parse_*``
+helpers read the command line's texts (bare numbers in the dataset's units, or with a
+unit: ``0.5mrad``, ``1mm``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from probcal.dataset import Dataset
+from probcal.errors import ProbcalError
+from probcal.units import Units
+
+MODELS = ("auto", "frames", "offsets", "flange", "full", "prior")
+
+
+@dataclass(frozen=True)
+class Choices:
+    """What to estimate and how to choose it (SI)."""
+
+    model: str = "full"                        # one of MODELS
+    prior: tuple | None = None                 # (length m, angle rad) tolerances
+    joint_sigma: float | str | None = None     # rad, "auto", or None: sensors.yaml's
+    deflection: tuple | str | None = None      # joint names, "auto", or None
+    gravity: tuple | None = None               # direction in frame 0 (default -z)
+    folds: int = 5                             # cross-validation folds
+    predictive_cv: bool = False
+
+    def check(self) -> None:
+        """A ProbcalError naming the option for a combination that cannot work."""
+        if self.model not in MODELS:
+            raise ProbcalError(None, f"unknown model {self.model!r} (use {', '.join(MODELS)})")
+        if self.prior is not None and self.model in ("frames", "offsets", "flange"):
+            raise ProbcalError(None, f"--prior has no effect with --model {self.model} (it "
+                                     f"is a prior for --model full, the tolerance of prior "
+                                     f"and auto)")
+        if self.gravity is not None and self.deflection is None:
+            raise ProbcalError(None, "--gravity has no effect without --deflection")
+        if self.deflection is not None and self.deflection != "auto" and \
+                not self.deflection:
+            raise ProbcalError(None, "--deflection names no joint (comma-separated joint "
+                                     "names, or auto)")
+        absolute_prior = self.prior is not None and self.model == "full"
+        if self.deflection == "auto" and absolute_prior:
+            raise ProbcalError(None, "--deflection auto cannot score the absolute --prior of "
+                                     "--model full; use --model prior --prior LENGTH,ANGLE")
+        if self.predictive_cv and absolute_prior:
+            raise ProbcalError(None, "--predictive-cv cannot cross-validate the absolute "
+                                     "--prior of --model full; use --model prior --prior "
+                                     "LENGTH,ANGLE")
+        if isinstance(self.joint_sigma, str) and self.joint_sigma != "auto":
+            raise ProbcalError(None, f"--joint-sigma must be a number or auto, got "
+                                     f"{self.joint_sigma!r}")
+        if isinstance(self.joint_sigma, float) and not self.joint_sigma > 0:
+            raise ProbcalError(None, f"--joint-sigma must be positive, got {self.joint_sigma}")
+
+    @property
+    def selecting(self) -> bool:
+        """Whether anything is chosen on data not fitted (so folds matter)."""
+        return self.model in ("auto", "prior") or self.joint_sigma == "auto" or \
+            self.deflection == "auto" or self.predictive_cv
+
+
+@dataclass
+class Outcome:
+    """The calibration and the record of each choice made on data (None: not chosen)."""
+
+    result: object                              # probcal.results.Result
+    joint_sigma: dict | None = None             # fit.yaml joint_sigma_selection
+    model: object = None                        # probcal.selection.Selection
+    deflection: dict | None = None              # fit.yaml deflection_selection
+
+    def tables(self, units: Units) -> str:
+        """The selection tables, as ``probcal calibrate`` prints them before its summary."""
+        from probcal import selection
+        out = []
+        if self.joint_sigma is not None:
+            out.append(selection.joint_sigma_text(self.joint_sigma))
+        if self.model is not None:
+            out.append(self.model.text(units))
+        if self.deflection is not None:
+            out.append(selection.deflection_text(self.deflection))
+        return "\n".join(out)
+
+
+def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
+                   validation: Dataset | None = None, **kwargs) -> Outcome:
+    """Calibrate ``dataset`` as ``choices`` say (module docstring). ``validation``: the
+    dataset to choose on (default: cross-validation); other keywords (robust, robust_k,
+    max_iterations, reweight, wrench_span) go to :func:`probcal.calibration.calibrate`.
+    The result's fit.yaml records each choice and, with ``validation``, its score there."""
+    from probcal import selection
+    from probcal.calibration import calibrate
+
+    choices.check()
+    kwargs = dict(kwargs)
+    if choices.deflection is not None and choices.deflection != "auto":
+        kwargs["deflection"] = list(choices.deflection)
+    if choices.gravity is not None:
+        kwargs["gravity"] = tuple(choices.gravity)
+    folds = choices.folds
+    sigma_info = None
+    if choices.joint_sigma == "auto":
+        sigma, sigma_info = selection.select_joint_sigma(
+            dataset, methods, validation=validation, folds=folds, **kwargs)
+        dataset = selection.with_joint_sigma(dataset, sigma)
+    elif choices.joint_sigma is not None:
+        dataset = selection.with_joint_sigma(dataset, float(choices.joint_sigma))
+    chosen = None
+    prior = choices.prior
+    if choices.model == "full":
+        # the plain calibration (its prior is an absolute prior)
+        result = calibrate(dataset, methods, dh_prior_sigma=prior, **kwargs)
+    else:
+        result, chosen = selection.calibrate_model(
+            dataset, choices.model, methods, tolerance=prior, validation=validation,
+            folds=folds,
+            tolerances=[prior] if prior is not None else selection.DEFAULT_TOLERANCES,
+            **kwargs)
+    deflection_info = None
+    if choices.deflection == "auto":
+        rung, _ = selection._candidate_of(result)
+        previous = result.fit
+        result, deflection_info = selection.select_deflection(
+            dataset, rung, methods, validation=validation, folds=folds, **kwargs)
+        if "model_selection" in previous:               # the rung chosen without deflection
+            result.fit["model_selection"] = previous["model_selection"]
+        result.fit["deflection_selection"] = deflection_info
+        seconds = result.fit["seconds"]
+        seconds["with_selection"] = previous["seconds"].get(
+            "with_selection", previous["seconds"]["total"]) + deflection_info["seconds"]
+        if result.deflection is not None:
+            kwargs["deflection"] = list(deflection_info["chosen"])
+    if validation is not None and (chosen is None or deflection_info is not None):
+        result.fit["validation"] = selection.validation_score(result, validation)
+    if choices.joint_sigma is not None:
+        result.fit["joint_sigma"] = (dataset.sensors.joints["sigma"]
+                                     / dataset.arm.units.angle_scale)
+    if sigma_info is not None:
+        result.fit["joint_sigma_selection"] = sigma_info
+        seconds = result.fit["seconds"]                # the whole selection, both searches
+        seconds["with_selection"] = seconds.get("with_selection", seconds["total"]) + \
+            sigma_info["seconds"]
+    if choices.predictive_cv:
+        result.fit["predictive_variance"] = selection.predictive_variance_factor(
+            dataset, result, methods, folds=folds, **kwargs)
+    return Outcome(result=result, joint_sigma=sigma_info, model=chosen,
+                   deflection=deflection_info)
+
+
+# --- the command line's texts ----------------------------------------------------------
+def parse_prior(text, units: Units) -> tuple:
+    """``LENGTH,ANGLE`` (bare numbers in ``units``, or with units: ``1mm,0.5deg``) -> SI
+    (length, angle)."""
+    from probcal.importers import parse_quantity
+
+    parts = str(text).split(",")
+    if len(parts) != 2:
+        raise ProbcalError(None, f"--prior must be LENGTH,ANGLE, got {text!r}")
+    try:
+        length = parse_quantity(parts[0], "length", units.length)
+        angle = parse_quantity(parts[1], "angle", units.angle)
+    except ProbcalError as e:
+        raise ProbcalError(None, f"--prior: {e.message}") from None
+    if not (length > 0 and angle > 0):
+        raise ProbcalError(None, f"--prior tolerances must be positive, got {text!r}")
+    return length, angle
+
+
+def parse_joint_sigma(text, units: Units) -> float | str:
+    """``auto``, or a revolute joint sigma (a bare number in ``units``' angle, or with a
+    unit: ``0.5mrad``) -> "auto" or rad."""
+    from probcal.importers import parse_quantity
+
+    if str(text).strip() == "auto":
+        return "auto"
+    try:
+        sigma = parse_quantity(text, "angle", units.angle)
+    except ProbcalError as e:
+        raise ProbcalError(None, f"--joint-sigma: {e.message}") from None
+    if not sigma > 0:
+        raise ProbcalError(None, f"--joint-sigma must be positive, got {text}")
+    return sigma
+
+
+def parse_deflection(text) -> tuple | str:
+    """``auto``, or comma-separated joint names -> "auto" or a tuple of names."""
+    if str(text).strip() == "auto":
+        return "auto"
+    names = tuple(n.strip() for n in str(text).split(",") if n.strip())
+    if not names:
+        raise ProbcalError(None, "--deflection names no joint (comma-separated joint "
+                                 "names, or auto)")
+    return names
+
+
+def parse_gravity(text) -> tuple:
+    """``X,Y,Z`` -> a direction (3 finite numbers, not all zero)."""
+    parts = str(text).split(",")
+    try:
+        g = [float(v) for v in parts]
+    except ValueError:
+        g = []
+    if len(g) != 3 or not all(abs(v) < float("inf") for v in g) or \
+            max(abs(v) for v in g) < 1e-300:
+        raise ProbcalError(None, f"--gravity must be three numbers X,Y,Z (a direction in "
+                                 f"frame 0, not zero), got {text!r}")
+    return tuple(g)
