@@ -116,11 +116,13 @@ def _point_groups(meas: Measurements):
 class FactorInfo:
     method: str
     label: str                # tracker/marker, sweep name, ...
-    kind: str                 # pose, circle, axis, wrench
+    kind: str                 # pose, pose-group, circle, axis, wrench, wrench-measured,
+                              # wrench-span
     index: int                # position in the graph
     per_measurement: int      # residual rows per measurement
     ids: list                 # measurement ids (pose ids, point index, trial)
-    latent: int = 0           # dims per measurement of its own unprioried variables (JMM lam)
+    latent: int = 0           # dims per measurement of its own latent variables (JMM lam,
+                              # or the true wrenches whose prior this factor is)
 
 
 @dataclass
@@ -321,10 +323,15 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
                 values.insert(wk, measured.copy())
                 dims[wk] = measured.size
                 nuisance.append((wk, f"wrenches.{ci}.true", "vector"))
+                ids = list(range(start, start + len(part.tau)))
+                # the measured wrenches are measurements too: their rows count in the
+                # method's chi-square, and the true wrenches' 6 dims per trial in its dof
+                factors.append(FactorInfo("jmm", "wrenches", "wrench-measured", graph.size(),
+                                          6, ids, latent=6))
                 graph.add(gtsam.PriorFactorVector(
                     wk, measured, gtsam.noiseModel.Diagonal.Sigmas(np.tile(sig6, len(part.tau)))))
                 factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(), arm.n,
-                                          list(range(start, start + len(part.tau)))))
+                                          ids))
                 graph.add(make_wrench_factor(layout, part, dh_keys, sensor_key, gk, qk,
                                              q_const=q0, wrench_key=wk))
         else:

@@ -298,11 +298,12 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
                 prior_dominated[n] = bool(covariance.loc[n, n] > 0.5 * dh_prior_sigma[i] ** 2)
 
     chi2_after, residuals = residual_table(problem, values)
-    # degrees of freedom: every residual row (measurements, joint-reading priors, the
-    # effective gauge rows, DH priors) minus every estimated tangent dimension
+    # degrees of freedom: every residual row (measurements, the measured wrenches of JMM's
+    # true ones among them; joint-reading priors, the effective gauge rows, DH priors)
+    # minus every estimated tangent dimension
     m = len(residuals)
     reading_prior_rows = sum(problem.dims[k] for k, label, _ in problem.nuisance_keys
-                             if label.endswith((".q", ".true")))
+                             if label.endswith(".q"))
     gauge_rows = sum(2 if meas.arm.joints[j].is_prismatic else 1 for _, _, j, _, _ in meas.sweeps)
     # JMM, n < 6: the preload's range part trades with the trials' lam (held by its prior)
     gauge_rows += sum(meas.arm.n for _, label, _ in problem.nuisance_keys
@@ -396,7 +397,7 @@ def chi2_per_method(problem: Problem, values) -> dict:
     :func:`residual_table`, without the table)."""
     chi2: dict = {}
     for info in problem.factors:
-        r = np.asarray(problem.graph.at(info.index).unwhitenedError(values))
+        r = np.asarray(problem.graph.at(info.index).whitenedError(values))
         chi2[info.method] = chi2.get(info.method, 0.0) + float(r @ r)
     return chi2
 
@@ -406,7 +407,7 @@ def residual_table(problem: Problem, values) -> tuple[dict, pd.DataFrame]:
     frames = []
     chi2: dict = {}
     for info in problem.factors:
-        r = np.asarray(problem.graph.at(info.index).unwhitenedError(values))
+        r = np.asarray(problem.graph.at(info.index).whitenedError(values))
         k = info.per_measurement
         R = r.reshape(-1, k)
         chi2[info.method] = chi2.get(info.method, 0.0) + float(r @ r)

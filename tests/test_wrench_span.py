@@ -121,8 +121,9 @@ def test_jmm_dof_counts_the_trials_own_latent_wrench():
 
 
 def test_cli_can_turn_the_wrench_model_off(tmp_path):
-    """--no-wrench-span: JMM factors of n rows per trial (true wrenches free) instead of
-    n + 6 (the seed's model); both run."""
+    """--no-wrench-span: each trial's n torque rows and its 6 measured-wrench rows, the
+    true wrench a variable (6 dims), instead of the seed's n + 6 rows with lam (n dims):
+    both run, with their own degrees of freedom."""
     import yaml
     from probcal.cli import main
     from probcal.dataset import write
@@ -132,10 +133,10 @@ def test_cli_can_turn_the_wrench_model_off(tmp_path):
     assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "a")]) == 0
     assert main(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "b"),
                  "--no-wrench-span"]) == 0
-    rows = [yaml.safe_load((tmp_path / r / "fit.yaml").read_text())["rows_per_method"]["jmm"]
-            for r in ("a", "b")]
+    fits = [yaml.safe_load((tmp_path / r / "fit.yaml").read_text()) for r in ("a", "b")]
     K = len(ds.wrenches)
-    assert rows == [K * 11, K * 5]
+    assert [f["rows_per_method"]["jmm"] for f in fits] == [K * 11, K * 11]
+    assert [f["dof_per_method"]["jmm"] for f in fits] == [K * 6, K * 5]
 
 
 def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range(tmp_path,
