@@ -12,6 +12,11 @@ variables, measurement model and whitening (:mod:`probcal.factors.pose_tracker`)
   may stop back-substitution short of sub-millimetre changes; here every factor touches
   every DH variable, the Bayes tree is one clique and it made no measured difference).
   After the warm-up and at :meth:`finish` the estimate is iterated to convergence.
+  Constant cost per update: with one clique, every ISAM2 update re-linearizes (a Python
+  callback each) and re-eliminates every factor it holds, so only the ``window`` (10) most
+  recent chunks stay nonlinear; older ones are folded into one linear prior (their
+  Gaussian at the current estimate) that replaces them. :meth:`finish` puts the folded
+  chunks back and iterates, so the final answer relinearizes all the data (once).
 - :class:`EKFCalibrator`: filterpy's ``ExtendedKalmanFilter`` over the parameters. State:
   the identifiable DH parameters, each tracker frame and each marker. A Pose3 (a tracker,
   a marker with orientation) is held as a reference pose and a tangent ``xi`` in the state
@@ -306,8 +311,11 @@ class ISAM2Calibrator(_Online):
     def __init__(self, template: Dataset, *, warmup: int = 30, alarm: float = 0.999,
                  relinearize_threshold: float = 1e-5, relinearize_skip: int = 1,
                  wildfire_threshold: float = 0.0, max_iterations: int = 20,
-                 tol: float = 1e-7):
+                 window: int | None = 10, tol: float = 1e-7):
         super().__init__(template, warmup=warmup, alarm=alarm, tol=tol)
+        if window is not None and window < 0:
+            raise ProbcalError(None, f"window must be at least 0 chunks (or None), got {window}")
+        self.window = window
         self.relinearize_threshold = relinearize_threshold
         self.relinearize_skip = relinearize_skip
         self.wildfire_threshold = wildfire_threshold
@@ -325,6 +333,7 @@ class ISAM2Calibrator(_Online):
         params.setOptimizationParams(gn)
         params.setRelinearizeThreshold(self.relinearize_threshold)
         params.relinearizeSkip = self.relinearize_skip
+        params.findUnusedFactorSlots = True           # reuse the slots of folded chunks
         self.isam_ = gtsam.ISAM2(params)
         graph = gtsam.NonlinearFactorGraph()
         rows = 0
@@ -334,9 +343,36 @@ class ISAM2Calibrator(_Online):
             for f in self._factors(batches):
                 graph.add(f)
             self.n_poses_ += c["pose"].nunique()
-        self.isam_.update(graph, self.problem_.values)
+        result = self.isam_.update(graph, self.problem_.values)
+        self._recent = list(result.getNewFactorsIndices())  # chunk factors kept nonlinear
+        self._prior = None            # slot of the linear prior of the folded chunks
+        self._folded = []             # the folded chunk factors, for finish()
         self._converge()
         return [self._record(rows, np.nan)]
+
+    def _add(self, graph: gtsam.NonlinearFactorGraph) -> None:
+        """Add a chunk's factors. Every factor involves every estimated variable: the
+        Bayes tree is one clique and ISAM2 re-linearizes and re-eliminates every factor it
+        holds at every update. So beyond ``window`` chunks, the oldest are folded, in the
+        same update, into one linear prior that replaces them: the sum of their Gaussians
+        and the previous prior's at the current estimate (a HessianFactor in a
+        LinearContainerFactor)."""
+        n, remove = graph.size(), []
+        if self.window is not None and len(self._recent) > self.window:
+            old = self._recent[:len(self._recent) - self.window]
+            remove = old + ([] if self._prior is None else [self._prior])
+            held = self.isam_.getFactorsUnsafe()
+            self._folded += [held.at(i) for i in old]
+            x0 = self.isam_.calculateEstimate()
+            lin = gtsam.GaussianFactorGraph()
+            for i in remove:
+                lin.push_back(held.at(i).linearize(x0))
+            graph.add(gtsam.LinearContainerFactor(gtsam.HessianFactor(lin), x0))
+            self._recent = self._recent[len(old):]
+        new = list(self.isam_.update(graph, gtsam.Values(), remove).getNewFactorsIndices())
+        self._recent += new[:n]
+        if remove:
+            self._prior = new[n]
 
     def _converge(self) -> None:
         """Empty updates until the estimate stops moving (relinearizing every time)."""
@@ -377,7 +413,7 @@ class ISAM2Calibrator(_Online):
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             graph.add(f)
-        self.isam_.update(graph, gtsam.Values())
+        self._add(graph)
         self.n_poses_ += poses["pose"].nunique()
         return self._record(len(b), nis)
 
@@ -386,7 +422,16 @@ class ISAM2Calibrator(_Online):
         return np.block([[jm.at(a, b) for b in keys] for a in keys])
 
     def finish(self) -> "ISAM2Calibrator":
+        """Put the folded chunks back (nonlinear, in place of their linear prior) and
+        iterate to convergence: the final estimate relinearizes all the data."""
         super().finish()
+        if self._prior is not None:
+            graph = gtsam.NonlinearFactorGraph()
+            for f in self._folded:
+                graph.add(f)
+            result = self.isam_.update(graph, gtsam.Values(), [self._prior])
+            self._recent = list(result.getNewFactorsIndices()) + self._recent
+            self._prior, self._folded = None, []
         self._converge()
         return self
 

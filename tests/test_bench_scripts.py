@@ -63,3 +63,20 @@ def test_deflection_consistency_tiny():
     assert len(re.findall(r"^  deflection\.j[23]\.(compliance|backlash) ", r.stdout, re.M)) == 4
     assert re.search(r"passed: \d/2 with the deflection, 0/2 fitted rigid", r.stdout), r.stdout
     assert "seed 2/2" in r.stderr
+
+
+def test_bench_online_tiny():
+    """A short stream: both runs and the ratios are printed, and the folded run's final
+    estimate is the unfolded one (no timing is asserted: the exit status may say the cost
+    grew on a noisy machine)."""
+    r = subprocess.run([sys.executable, str(SCRIPTS / "bench_online.py"), "--poses", "200"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode in (0, 1), r.stderr
+    out = r.stdout
+    for label in ("folded (window 10)", "unfolded (window None)"):
+        assert re.search(rf"^  {re.escape(label)} +per update +\d+\.\d+ ms first 10 %", out,
+                         re.M), out
+    assert re.search(r"^ratio unfolded/folded: last updates x\d+\.\d+, total x\d+\.\d+$", out,
+                     re.M), out
+    m = re.search(r"^final estimates apart: (\S+) batch std", out, re.M)
+    assert m and float(m.group(1)) < 1e-3, out

@@ -179,3 +179,31 @@ def test_a_bad_chunk_is_refused_and_the_estimator_goes_on(stream, method):
     a, _ = online.finish().estimate()
     b, _ = clean.finish().estimate()
     np.testing.assert_allclose(a["estimate"], b["estimate"], rtol=0, atol=1e-12)
+
+
+def test_isam2_holds_a_bounded_number_of_factors(stream):
+    """Chunks older than the window are folded into one linear prior, so ISAM2 holds at
+    most window + 1 chunk factors and the prior whatever the stream's length (constant cost
+    per update); estimates along the stream stay at the unfolded ones, and finish() puts
+    the folded chunks back: the final answer is the one without folding."""
+    from probcal.online import ISAM2Calibrator
+    ds, batch = stream
+    folded, full = ISAM2Calibrator(ds, window=3), ISAM2Calibrator(ds, window=None)
+    held = []
+    for c in chunks(ds.poses, 10):
+        folded.update(c)
+        full.update(c)
+        if folded.ready_:
+            held.append(folded.isam_.getFactorsUnsafe().nrFactors())
+    assert max(held) == 3 + 2 and held[-1] == 3 + 2
+    assert full.isam_.getFactorsUnsafe().nrFactors() == 25         # one per chunk
+    std = batch.parameters.set_index("name")["std"]
+    a = folded.history.set_index(["n_poses", "name"])["estimate"]
+    b = full.history.set_index(["n_poses", "name"])["estimate"]
+    names = list(batch.covariance.index)
+    z = ((a - b).unstack()[names] / std[names]).abs().to_numpy()
+    assert z.max() < 0.01, z.max()                           # measured 2e-3
+    assert folded.finish().isam_.getFactorsUnsafe().nrFactors() == 25
+    zf, _, _ = _compare(folded, batch)
+    zn, _, _ = _compare(full.finish(), batch)
+    assert abs(zf - zn) < 1e-4, (zf, zn)
