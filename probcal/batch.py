@@ -759,7 +759,9 @@ def batch_simulate(arm: Arm, methods, out: str | Path, *, profile: str = "ideal"
     calibrate_options = dict(calibrate_options or {})
     _check_options(simulate_options, calibrate_options)   # fail now, not once per seed
     settings = {"arm": arm.to_dict(), "methods": methods, "profile": profile,
-                "simulate_options": {k: (v.to_dict() if hasattr(v, "to_dict") else v)
+                "simulate_options": {k: (v.to_dict() if hasattr(v, "to_dict") else
+                                         np.asarray(v).tolist() if k == "configurations"
+                                         else v)
                                      for k, v in sorted(simulate_options.items())},
                 "calibrate_options": dict(sorted(calibrate_options.items()))}
     kw = {"arm": arm, "methods": methods, "profile": profile,

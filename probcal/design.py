@@ -264,6 +264,8 @@ def read_configurations(path, arm: Arm) -> np.ndarray:
     missing = [n for n in arm.joint_names if n not in df.columns]
     if missing:
         raise DatasetError(path, f"missing joint columns {missing} of arm {arm.name!r}")
+    if df.empty:
+        raise DatasetError(path, "no configurations (a header and no rows)")
     q = df[arm.joint_names].apply(pd.to_numeric, errors="coerce").to_numpy(float)
     bad = np.argwhere(~np.isfinite(q))
     if len(bad):

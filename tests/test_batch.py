@@ -373,3 +373,32 @@ def test_a_summary_of_an_older_probcal_is_upgraded_not_refused(tmp_path):
     again = read_summary(out)
     assert list(again.columns) == CALIBRATE_COLUMNS
     assert pd.isna(again["model"].iloc[0]) and again["model"].iloc[1] == "full"
+
+
+def test_batch_simulate_measures_one_plan_in_every_trial(tmp_path):
+    """--configurations: every seed's truth measured at the same planned configurations
+    (the design's Monte Carlo), each trial as simulate(configurations=...) calibrates it;
+    batch.yaml records the plan, so a re-run with another plan is refused."""
+    import numpy as np
+
+    from probcal.calibration import calibrate
+    from probcal.design import candidate_configurations, write_configurations
+    arm = builtin_arm("sarcos5")
+    q = candidate_configurations(arm, 15, np.random.default_rng(2))
+    plan = tmp_path / "plan.csv"
+    write_configurations(plan, arm, q)
+    out = tmp_path / "MC"
+    args = ["batch", "simulate", "--arm", "sarcos5", "--seeds", "0:4", "--workers", "0",
+            "--quiet", "--out", str(out)]
+    assert main(args + ["--configurations", str(plan)]) == 0
+    df = rows_of(out)
+    assert (df["status"] == "ok").all()
+    for seed in (0, 3):
+        direct = calibrate(simulate(arm, ["open-loop"], "ideal", seed, configurations=q))
+        row = df[df["seed"] == seed].iloc[0]
+        assert row["dof"] == direct.fit["dof"] and row["chi2"] == pytest.approx(direct.fit["chi2"])
+    write_configurations(plan, arm, q[:10])
+    assert main(args + ["--configurations", str(plan)]) == 2    # other settings: refused
+    assert main(args[:-1] + [str(tmp_path / "MC2"), "--configurations", str(plan),
+                             "--poses", "5"]) == 2
+    assert not (tmp_path / "MC2").exists()

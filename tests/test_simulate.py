@@ -613,3 +613,39 @@ def test_last_axis_is_fixed_in_frame_n_and_markers_avoid_it(arm):
     for M in ds.truth_frames.markers.values():
         off = M[:3, 3] - p
         assert np.linalg.norm(off - (off @ d) * d) >= 0.04
+
+
+def test_cli_measures_a_design_plan_of_configurations(tmp_path, capsys):
+    """--configurations: the open-loop poses are the plan's configurations (readings within
+    the joint noise of them, one pose per row, in order), measured from the same truth and
+    reproduced by the reference; the held-out poses follow them; errors are one line."""
+    from probcal.design import candidate_configurations, write_configurations
+    arm = builtin_arm("puma560")
+    q = candidate_configurations(arm, 12, np.random.default_rng(4))
+    plan = tmp_path / "plan.csv"
+    write_configurations(plan, arm, q)
+    base = ["simulate", "--arm", "puma560", "--methods", "open-loop", "--markers", "2",
+            "--seed", "5", "--configurations", str(plan)]
+    assert main(base + ["--out", str(tmp_path / "D"), "--holdout", "6"]) == 0
+    capsys.readouterr()
+    ds = load(tmp_path / "D")
+    readings = ds.poses.drop_duplicates("pose")[arm.joint_names].to_numpy()
+    assert list(ds.poses["pose"].unique()) == list(range(12)) and len(ds.poses) == 24
+    sigma = ds.sensors.joints["sigma"]
+    assert np.abs(readings - q).max() < 6 * sigma and np.abs(readings - q).max() > 0
+    check_white(ref_tracker_z(RefDataset(tmp_path / "D"), "poses"), "planned poses")
+    held = load(tmp_path / "D-holdout")
+    assert sorted(held.poses["pose"].unique()) == list(range(12, 18))
+    bad = tmp_path / "bad.csv"
+    q_out = q[:2].copy()
+    q_out[1, 2] = np.radians(500.0)
+    write_configurations(bad, arm, q_out)
+    for extra, why in ((["--configurations", str(bad)], "configuration 2: j3 = 500 deg is "
+                                                        "outside its limits"),
+                       (["--configurations", str(plan), "--poses", "3"], "give one"),
+                       (["--configurations", str(plan), "--methods", "cpa"], "no open-loop"),
+                       (["--configurations", str(tmp_path / "none.csv")], "no such file")):
+        assert main(["simulate", "--arm", "puma560", "--out", str(tmp_path / "F")] + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and why in err, err
+    assert not (tmp_path / "F").exists()

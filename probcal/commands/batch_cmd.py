@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from probcal.commands.args import positive_float
+from probcal.errors import ProbcalError
 from probcal.simulate.profiles import PROFILES
 
 _EPILOG = """\
@@ -101,6 +102,9 @@ def register(sub) -> None:
                    help="seeds A..B-1 (or A:B:STEP, or a,b,c); default 0:100")
     s.add_argument("--poses", type=_positive, metavar="N",
                    help="open loop: poses per trial (default: the simulator's)")
+    s.add_argument("--configurations", metavar="CSV",
+                   help="open loop: measure these configurations in every trial instead of "
+                        "random ones (a 'probcal design' plan, in the arm's units)")
     s.add_argument("--markers", type=_positive, metavar="K", help="markers on the last link")
     s.add_argument("--orientation", action="store_true", help="also measure orientations")
     s.add_argument("--cpa-points", type=_positive, metavar="N", help="CPA points per sweep")
@@ -145,6 +149,12 @@ def run_simulate(args) -> int:
                              ("cpa_points", args.cpa_points)) if v is not None}
     if args.orientation:
         sim["orientation"] = True
+    if args.configurations is not None:
+        if args.poses is not None:
+            raise ProbcalError(None, "--poses and --configurations: give one (the plan's "
+                                     "rows are the poses)")
+        from probcal.design import read_configurations
+        sim["configurations"] = read_configurations(args.configurations, arm)
     report = batch_simulate(arm, args.methods, args.out, profile=args.profile, seeds=seeds,
                             simulate_options=sim, calibrate_options=_calibrate_options(args),
                             keep_results=args.keep_results, scheduler=args.scheduler,

@@ -49,6 +49,9 @@ def register(subparsers) -> None:
     g = p.add_argument_group("experiment")
     g.add_argument("--poses", type=positive_int, default=None, metavar="N",
                    help="open loop: number of random poses (default: 250)")
+    g.add_argument("--configurations", metavar="CSV",
+                   help="open loop: measure these configurations instead of random ones (a "
+                        "'probcal design' plan: one column per joint, in the arm's units)")
     g.add_argument("--markers", type=positive_int, default=1, metavar="K",
                    help="markers on the last link, m1..mK (default: 1)")
     g.add_argument("--orientation", action="store_true",
@@ -129,9 +132,16 @@ def run(args) -> int:
     if args.tool_deflection and "open-loop" not in methods:
         raise ProbcalError(None, "--tool-deflection moves the open-loop poses, but --methods "
                                  "has no open-loop")
-    if args.poses is not None and "open-loop" not in methods:
-        raise ProbcalError(None, "--poses: the open-loop poses, but --methods has no "
-                                 "open-loop")
+    for opt, value in (("--poses", args.poses), ("--configurations", args.configurations)):
+        if value is not None and "open-loop" not in methods:
+            raise ProbcalError(None, f"{opt}: the open-loop poses, but --methods has no "
+                                     f"open-loop")
+    if args.configurations is not None:
+        if args.poses is not None:
+            raise ProbcalError(None, "--poses and --configurations: give one (the plan's "
+                                     "rows are the poses)")
+        from probcal.design import read_configurations
+        kwargs["configurations"] = read_configurations(args.configurations, arm)
     held = None
     if args.holdout is None:
         ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)

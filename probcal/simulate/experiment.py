@@ -72,6 +72,8 @@ class Options:
     units: Units | None = None       # file units (default: the arm's)
     sigmas: dict | None = None       # ideal profile: sensors.yaml sigmas (SI) to use
     tool_deflection: tuple = ()      # open loop: ((joint, compliance rad/m, backlash rad), ...)
+    configurations: object = None    # open loop: (N, n) true configurations to measure
+                                     # (SI; e.g. a probcal design plan) instead of random ones
 
     def check(self) -> "Options":
         def need(ok, what):
@@ -91,6 +93,11 @@ class Options:
              "manufacturing error sigmas must be >= 0")
         need(self.nominal_frames in ("rough", "none"),
              f"nominal_frames must be 'rough' or 'none', got {self.nominal_frames!r}")
+        if self.configurations is not None:
+            q = np.asarray(self.configurations, dtype=float)
+            need(q.ndim == 2 and len(q) >= 1, "configurations must be an (N, n) array of "
+                                              "at least one configuration")
+            need(bool(np.all(np.isfinite(q))), "configurations must be finite numbers")
         return self
 
 
@@ -181,20 +188,24 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
     tool_deflection = _tool_deflection(nominal, opts.tool_deflection, markers)
 
     tables, used_trackers, used_markers, sensor2base = {}, {}, {}, None
+    planned = _planned(nominal, opts.configurations)
     if "open-loop" in methods:
         name = dev.pose_tracker.name
         tables["poses"] = simulate_open_loop(
             true_arm, limits, tracker_T[name], markers, dev.pose_tracker, dev.joints,
             rng["open-loop"], poses=opts.poses, orientation=opts.orientation, tracker_name=name,
-            deflection=tool_deflection)
+            deflection=tool_deflection, configurations=planned)
         if holdout:
             held = simulate_open_loop(
                 true_arm, limits, tracker_T[name], markers, dev.pose_tracker, dev.joints,
                 rng["holdout"], poses=holdout, orientation=opts.orientation,
                 tracker_name=name, deflection=tool_deflection)
-            held["pose"] += opts.poses
+            held["pose"] += tables["poses"]["pose"].nunique()
         used_trackers[name] = tracker_T[name]
         used_markers.update(markers)
+    elif planned is not None:
+        raise ProbcalError(None, "simulate: configurations are open-loop poses: add open-loop "
+                                 "to the methods")
     if "cpa" in methods:
         name = dev.circle_tracker.name
         first = next(iter(circle_markers.values()))
@@ -250,6 +261,28 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
     return ds, Dataset(arm=nominal, frames=held_frames, sensors=stated, poses=held,
                        truth_arm=true_arm, truth_frames=held_truth,
                        truth_deflection=tool_deflection)
+
+
+def _planned(arm: Arm, configurations):
+    """The (N, n) open-loop configurations asked for (SI), checked against the arm's size
+    and joint limits; None for random ones."""
+    if configurations is None:
+        return None
+    q = np.asarray(configurations, dtype=float)
+    if q.shape[1] != arm.n:
+        raise ProbcalError(None, f"simulate: configurations have {q.shape[1]} joints, arm "
+                                 f"{arm.name!r} has {arm.n}")
+    lim = arm.limits()
+    bad = np.argwhere((q < lim[:, 0] - 1e-12) | (q > lim[:, 1] + 1e-12))
+    if len(bad):
+        k, j = bad[0]
+        joint = arm.joints[j]
+        scale = arm.units.length_scale if joint.is_prismatic else arm.units.angle_scale
+        unit = arm.units.length if joint.is_prismatic else arm.units.angle
+        raise ProbcalError(None, f"simulate: configuration {k + 1}: {joint.name} = "
+                                 f"{q[k, j] / scale:.6g} {unit} is outside its limits "
+                                 f"[{lim[j, 0] / scale:.6g}, {lim[j, 1] / scale:.6g}] {unit}")
+    return q
 
 
 def _tool_deflection(arm: Arm, terms, markers: dict):
