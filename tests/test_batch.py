@@ -402,3 +402,26 @@ def test_batch_simulate_measures_one_plan_in_every_trial(tmp_path):
     assert main(args[:-1] + [str(tmp_path / "MC2"), "--configurations", str(plan),
                              "--poses", "5"]) == 2
     assert not (tmp_path / "MC2").exists()
+
+
+def test_monte_carlo_figure_of_the_summary(tmp_path, capsys):
+    """batch simulate --plot: the figure of the normalized errors is written (PNG) from the
+    whole summary; with too few trials it is a one-line error and an earlier figure stays."""
+    import numpy as np
+
+    from probcal.report.monte_carlo import normalized_errors
+    summary = pd.DataFrame({"status": ["ok", "ok", "error"], "err.a": [0.2, -0.4, 9.0],
+                            "std.a": [0.1, 0.2, 1.0], "err.b": [np.nan] * 3,
+                            "std.b": [np.nan] * 3})
+    z = normalized_errors(summary)
+    assert list(z.columns) == ["a"] and z["a"].tolist() == pytest.approx([2.0, -2.0])
+    out, png = tmp_path / "MC", tmp_path / "mc.png"
+    args = ["batch", "simulate", "--arm", "sarcos5", "--poses", "20", "--workers", "0",
+            "--quiet", "--out", str(out), "--plot", str(png)]
+    assert main(args + ["--seeds", "0:6"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    before = png.read_bytes()
+    assert main(args[:-3] + [str(tmp_path / "MC1"), "--plot", str(png), "--seeds", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "at least 2 trials" in err and "\n" not in err
+    assert png.read_bytes() == before

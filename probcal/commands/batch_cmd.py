@@ -108,6 +108,10 @@ def register(sub) -> None:
     s.add_argument("--markers", type=_positive, metavar="K", help="markers on the last link")
     s.add_argument("--orientation", action="store_true", help="also measure orientations")
     s.add_argument("--cpa-points", type=_positive, metavar="N", help="CPA points per sweep")
+    s.add_argument("--plot", metavar="PNG",
+                   help="also write the Monte Carlo figure: normalized errors against N(0,1), "
+                        "empirical / reported std per parameter, NEES against chi-square "
+                        "(from the whole summary; re-run the same command to redraw)")
     s.add_argument("--keep-results", action="store_true",
                    help="also write each seed's result folder to RESULTS/results/seed-NNNNNN")
     _common(s)
@@ -160,9 +164,18 @@ def run_simulate(args) -> int:
                             keep_results=args.keep_results, scheduler=args.scheduler,
                             workers=args.workers, chunk=args.chunk,
                             retry_errors=not args.keep_errors, progress=not args.quiet)
+    summary = read_summary(report.summary)
     if not args.quiet:
         from probcal.analysis.consistency import consistency_table
-        table = consistency_table(read_summary(report.summary))
+        table = consistency_table(summary)
         if len(table):
             print(table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    if args.plot:
+        from probcal.plots import save_png_atomic
+        from probcal.report.monte_carlo import monte_carlo_figure
+        fig = monte_carlo_figure(summary, title=f"{arm.name}, {args.methods}, profile "
+                                                f"{args.profile}: {len(summary)} seeds")
+        save_png_atomic(fig, args.plot)
+        if not args.quiet:
+            print(f"wrote {args.plot}")
     return _finish(report, args)
