@@ -237,6 +237,33 @@ def design_poses(arm: Arm, K: int, candidates, *, index: str = "O1", method: str
                   sensors=sensors, orientation=orientation)
 
 
+def memory_needed(arm: Arm, count: int, K: int, *, index: str = "O1",
+                  method: str = "greedy", marker2last=None, sensors: Sensors | None = None,
+                  orientation: bool = False, pilot: int = 400) -> int:
+    """Peak bytes :func:`design_poses` of ``count`` candidates allocates, measured on a
+    pilot of ``pilot`` candidates (tracemalloc) and scaled: it grows linearly with the
+    number of candidates (their Jacobian blocks and the selection's work on them)."""
+    import tracemalloc
+
+    n = min(int(count), int(pilot))
+    if n >= count:
+        return 0                                      # as cheap as the pilot itself
+    q = candidate_configurations(arm, n, np.random.default_rng(0))
+    started = not tracemalloc.is_tracing()
+    if started:
+        tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        design_poses(arm, min(K, n), q, index=index, method=method, marker2last=marker2last,
+                     sensors=sensors, orientation=orientation)
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        if started:
+            tracemalloc.stop()
+    return int(peak * count / n)
+
+
 # --- configurations files ----------------------------------------------------------------
 def configurations_table(arm: Arm, q) -> pd.DataFrame:
     """``pose`` and the joint columns, in the arm's units (``arm.units``)."""

@@ -252,3 +252,29 @@ def test_designed_poses_beat_random_poses_in_heldout_error():
             assert d.indices()["O1"] > d.indices_of(q)["O1"]
             random.append(_heldout_rmse(ds, q, held, rng))
     assert np.median(designed) < 0.75 * np.median(random), (designed, random)
+
+
+def test_design_refuses_more_candidates_than_memory_holds(tmp_path, monkeypatch, capsys):
+    """The pilot's estimate of the design's peak memory scales to the real one, and a
+    candidate count that would not fit is one line (the process was killed silently)."""
+    import tracemalloc
+
+    from probcal.commands import design_cmd
+    from probcal.design import memory_needed
+    arm = builtin_arm("iiwa14")
+    q = candidate_configurations(arm, 3000, np.random.default_rng(0))
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        design_poses(arm, 15, q)
+        peak = tracemalloc.get_traced_memory()[1] - base
+    finally:
+        tracemalloc.stop()
+    assert memory_needed(arm, 3000, 15) == pytest.approx(peak, rel=0.25)
+    monkeypatch.setattr(design_cmd, "_available_memory", lambda: 2 ** 30)    # 1 GiB free
+    out = tmp_path / "plan.csv"
+    assert main(["design", "--arm", "iiwa14", "--candidates", "1000000", "--poses", "15",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "needs about" in err and "1.0 GiB available" in err and "\n" not in err
+    assert not out.exists()

@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
 from probcal.analysis.observability import INDICES
 from probcal.arms import resolve_arm
-from probcal.design import (METHODS, candidate_configurations, design_poses,
+from probcal.design import (METHODS, candidate_configurations, design_poses, memory_needed,
                             write_configurations)
 from probcal.dataset import check_output_file
 from probcal.errors import ProbcalError
@@ -65,12 +66,40 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux /proc/meminfo), or None."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _check_memory(arm, args, marker) -> None:
+    """Refuse, in one line, a candidate count whose design would not fit in memory (the
+    process would be killed without a word)."""
+    free = _available_memory()
+    if free is None or args.candidates <= 50_000:
+        return
+    need = memory_needed(arm, args.candidates, args.poses, index=args.index,
+                         method=args.method, marker2last=marker)
+    if need > 0.8 * free:
+        fits = int(args.candidates * 0.8 * free / need)
+        raise ProbcalError(None, f"--candidates {args.candidates} needs about "
+                                 f"{need / 2**30:.1f} GiB, more than the "
+                                 f"{free / 2**30:.1f} GiB available: use at most about "
+                                 f"{fits} candidates")
+
+
 def run(args) -> int:
     check_output_file(args.out)
     arm = resolve_arm(args.arm)
     rng = np.random.default_rng(args.seed)
-    candidates = candidate_configurations(arm, args.candidates, rng)
     marker = None if args.marker is None else args.marker * arm.units.length_scale
+    _check_memory(arm, args, marker)
+    candidates = candidate_configurations(arm, args.candidates, rng)
     design = design_poses(arm, args.poses, candidates, index=args.index, method=args.method,
                           marker2last=marker)
     try:
