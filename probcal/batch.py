@@ -267,10 +267,15 @@ def choice_texts(**given) -> dict:
     from probcal.units import SI
     choices = read_choices(out, SI)
     choices.check()
-    if "folds" in out and not choices.selecting:
-        raise ProbcalError(None, "--folds has no effect here: it is the cross-validation of "
-                                 "--model auto|prior, --joint-sigma auto, --deflection auto "
-                                 "or --predictive-cv")
+    if "folds" in out:
+        if not choices.selecting:
+            raise ProbcalError(None, "--folds has no effect here: it is the cross-validation "
+                                     "of --model auto|prior, --joint-sigma auto, --deflection "
+                                     "auto or --predictive-cv")
+        if out["folds"] < 2:
+            raise ProbcalError(None, f"--folds must be at least 2, got {out['folds']}")
+        if out["folds"] == 5:
+            del out["folds"]                   # the default: batch.yaml records it as absent
     return out
 
 
@@ -279,6 +284,12 @@ def read_choices(texts: dict, units):
     in ``units``."""
     from probcal import choices as ch
     t = {**CHOICE_TEXTS, **texts}
+    if t["folds"] is not None and (isinstance(t["folds"], bool) or
+                                   not isinstance(t["folds"], int)):
+        raise ProbcalError(None, f"folds must be an integer, got {t['folds']!r}")
+    if not isinstance(t["predictive_cv"], bool):
+        raise ProbcalError(None, f"predictive_cv must be true or false, got "
+                                 f"{t['predictive_cv']!r}")
     return ch.Choices(
         model=t["model"],
         prior=None if t["prior"] is None else ch.parse_prior(t["prior"], units),
@@ -758,6 +769,12 @@ def batch_simulate(arm: Arm, methods, out: str | Path, *, profile: str = "ideal"
     simulate_options = dict(simulate_options or {})
     calibrate_options = dict(calibrate_options or {})
     _check_options(simulate_options, calibrate_options)   # fail now, not once per seed
+    if simulate_options.get("configurations") is not None:
+        from probcal.simulate.experiment import planned_configurations
+        if "open-loop" not in methods:
+            raise ProbcalError(None, "configurations are open-loop poses, but the methods "
+                                     "have no open-loop")
+        planned_configurations(arm, simulate_options["configurations"])
     settings = {"arm": arm.to_dict(), "methods": methods, "profile": profile,
                 "simulate_options": {k: (v.to_dict() if hasattr(v, "to_dict") else
                                          np.asarray(v).tolist() if k == "configurations"

@@ -18,6 +18,7 @@ unit: ``0.5mrad``, ``1mm``).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from probcal.dataset import Dataset
@@ -25,6 +26,8 @@ from probcal.errors import ProbcalError
 from probcal.units import Units
 
 MODELS = ("auto", "frames", "offsets", "flange", "full", "prior")
+#: rad: a joint-reading sigma above this is taken for a wrong unit (28.6 deg)
+MAX_JOINT_SIGMA = 0.5
 
 
 @dataclass(frozen=True)
@@ -177,6 +180,9 @@ def parse_prior(text, units: Units) -> tuple:
         raise ProbcalError(None, f"--prior: {e.message}") from None
     if not (length > 0 and angle > 0):
         raise ProbcalError(None, f"--prior tolerances must be positive, got {text!r}")
+    if not (length < 1e3 and angle < 2 * math.pi):
+        raise ProbcalError(None, f"--prior {text!r} is no manufacturing tolerance (at most "
+                                 f"1 km and one turn): a wrong unit?")
     return length, angle
 
 
@@ -193,6 +199,9 @@ def parse_joint_sigma(text, units: Units) -> float | str:
         raise ProbcalError(None, f"--joint-sigma: {e.message}") from None
     if not sigma > 0:
         raise ProbcalError(None, f"--joint-sigma must be positive, got {text}")
+    if not sigma < MAX_JOINT_SIGMA:
+        raise ProbcalError(None, f"--joint-sigma {text} is no joint-reading noise (above "
+                                 f"{MAX_JOINT_SIGMA} rad): a wrong unit?")
     return sigma
 
 
@@ -200,10 +209,17 @@ def parse_deflection(text) -> tuple | str:
     """``auto``, or comma-separated joint names -> "auto" or a tuple of names."""
     if str(text).strip() == "auto":
         return "auto"
-    names = tuple(n.strip() for n in str(text).split(",") if n.strip())
-    if not names:
+    names = tuple(n.strip() for n in str(text).split(","))
+    if not any(names):
         raise ProbcalError(None, "--deflection names no joint (comma-separated joint "
                                  "names, or auto)")
+    if "auto" in names:
+        raise ProbcalError(None, f"--deflection is auto or joint names, not both: {text!r}")
+    if not all(names):
+        raise ProbcalError(None, f"--deflection has an empty joint name: {text!r}")
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ProbcalError(None, f"--deflection names {', '.join(repeated)} twice")
     return names
 
 

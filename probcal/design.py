@@ -280,24 +280,57 @@ def write_configurations(path, arm: Arm, q) -> None:
 
 
 def read_configurations(path, arm: Arm) -> np.ndarray:
-    """Configurations (K, n, SI) from a CSV written by :func:`write_configurations`."""
+    """Configurations (K, n, SI) from a CSV written by :func:`write_configurations`: one
+    row per configuration, in order, one column per joint of ``arm`` in its units and
+    optionally ``pose`` (its ids are not used); any other column, a row of another length
+    than the header, a missing or non-numeric value is a DatasetError naming the file."""
+    import csv
+
     path = Path(path)
     try:
-        df = pd.read_csv(path)
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            rows = list(csv.reader(f))
     except FileNotFoundError:
         raise DatasetError(path, "no such file") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
-        raise DatasetError(path, f"not a readable CSV ({str(e).splitlines()[0]})") from None
-    missing = [n for n in arm.joint_names if n not in df.columns]
+    except IsADirectoryError:
+        raise DatasetError(path, "is a folder, not a CSV file of configurations") from None
+    except UnicodeDecodeError:
+        raise DatasetError(path, "not a UTF-8 text file") from None
+    except OSError as e:
+        raise DatasetError(path, f"cannot read: {e.strerror or e}") from None
+    except csv.Error as e:
+        raise DatasetError(path, f"not a readable CSV ({e})") from None
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise DatasetError(path, "empty file")
+    header = [c.strip() for c in rows[0]]
+    repeated = sorted({c for c in header if header.count(c) > 1})
+    if repeated:
+        raise DatasetError(path, f"repeated columns {repeated}")
+    missing = [n for n in arm.joint_names if n not in header]
     if missing:
         raise DatasetError(path, f"missing joint columns {missing} of arm {arm.name!r}")
-    if df.empty:
+    extra = [c for c in header if c not in arm.joint_names and c != "pose"]
+    if extra:
+        raise DatasetError(path, f"columns {extra} are not joints of arm {arm.name!r} (a "
+                                 f"plan has pose and {', '.join(arm.joint_names)})")
+    if len(rows) == 1:
         raise DatasetError(path, "no configurations (a header and no rows)")
-    q = df[arm.joint_names].apply(pd.to_numeric, errors="coerce").to_numpy(float)
-    bad = np.argwhere(~np.isfinite(q))
-    if len(bad):
-        r, c = bad[0]
-        raise DatasetError(path, f"row {r + 2}, column {arm.joint_names[c]}: not a number")
+    for r, fields in enumerate(rows[1:], start=2):
+        if len(fields) != len(header):
+            raise DatasetError(path, f"row {r} has {len(fields)} fields, the header "
+                                     f"{len(header)}")
+    cols = [header.index(n) for n in arm.joint_names]
+    q = np.empty((len(rows) - 1, arm.n))
+    for r, fields in enumerate(rows[1:]):
+        for j, c in enumerate(cols):
+            try:
+                q[r, j] = float(fields[c])
+            except ValueError:
+                q[r, j] = np.nan
+            if not np.isfinite(q[r, j]):
+                raise DatasetError(path, f"row {r + 2}, column {arm.joint_names[j]}: not a "
+                                         f"number ({fields[c]!r})")
     return q * joint_scales(arm)
 
 

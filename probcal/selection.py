@@ -309,6 +309,9 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
     if dataset.poses is None:
         raise CalibrationError(file, "model selection scores marker positions: it needs "
                                      "poses.csv")
+    if methods is not None and "open-loop" not in methods:
+        raise CalibrationError(file, "model selection scores the open-loop marker positions: "
+                                     "--methods must include open-loop")
     cands = candidates(rungs, tolerances)
     n_poses = dataset.poses["pose"].nunique()
     if validation is None and not 2 <= folds <= n_poses:

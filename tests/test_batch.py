@@ -425,3 +425,35 @@ def test_monte_carlo_figure_of_the_summary(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "at least 2 trials" in err and "\n" not in err
     assert png.read_bytes() == before
+
+
+def test_batch_refuses_choices_and_plans_that_no_dataset_or_seed_can_take(tmp_path):
+    """Refused before anything runs (they failed once per dataset or seed, exit 1, and
+    left a folder): too few folds, auto mixed with joint names, a plan beyond the joint
+    limits or without open-loop; the default folds given explicitly resume as absent."""
+    import numpy as np
+
+    from probcal.design import write_configurations
+    data = make_datasets(tmp_path, 1, poses=20)
+    for choices, why in (({"model": "auto", "folds": 1}, "--folds must be at least 2"),
+                         ({"deflection": "auto,j4"}, "auto or joint names, not both"),
+                         ({"deflection": "j4,j4"}, "names j4 twice")):
+        with pytest.raises(ProbcalError, match=why):
+            batch_calibrate(data, tmp_path / "R", workers=0, progress=False, choices=choices)
+        assert not (tmp_path / "R").exists()
+    batch_calibrate(data, tmp_path / "R5", workers=0, progress=False,
+                    choices={"model": "auto", "folds": 3})
+    rep = batch_calibrate(data, tmp_path / "R6", workers=0, progress=False,
+                          choices={"model": "auto"})
+    again = batch_calibrate(data, tmp_path / "R6", workers=0, progress=False,
+                            choices={"model": "auto", "folds": 5})
+    assert (rep.ran, again.skipped) == (1, 1)
+    arm = builtin_arm("sarcos5")
+    plan = tmp_path / "plan.csv"
+    write_configurations(plan, arm, np.radians([[0, 0, 0, 0, 95.0]]))
+    base = ["batch", "simulate", "--arm", "sarcos5", "--seeds", "0:2", "--workers", "0",
+            "--quiet", "--configurations", str(plan)]
+    assert main(base + ["--out", str(tmp_path / "S1")]) == 2
+    write_configurations(plan, arm, np.radians([[0, 0, 0, 0, 45.0]]))
+    assert main(base + ["--out", str(tmp_path / "S2"), "--methods", "cpa"]) == 2
+    assert not (tmp_path / "S1").exists() and not (tmp_path / "S2").exists()

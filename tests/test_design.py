@@ -2,6 +2,7 @@
 differences, greedy/exchange against brute force, the CLI, and designed poses beating
 random poses in held-out error."""
 import itertools
+import re
 
 import numpy as np
 import pandas as pd
@@ -278,3 +279,25 @@ def test_design_refuses_more_candidates_than_memory_holds(tmp_path, monkeypatch,
     err = capsys.readouterr().err.strip()
     assert "needs about" in err and "1.0 GiB available" in err and "\n" not in err
     assert not out.exists()
+
+
+def test_a_plan_file_is_read_strictly(tmp_path):
+    """A row longer than the header was read shifted by one column (pandas took the first
+    field for an index) and a column for a joint the arm lacks was ignored: both are one
+    line now, as are a repeated column and a folder."""
+    arm = builtin_arm("sarcos5")
+    cases = {"pose,j1,j2,j3,j4,j5\n0,10,20,30,40,50,7\n": "row 2 has 7 fields, the header 6",
+             "pose,j1,j2,j3,j4,j5,j6\n0,1,2,3,4,5,6\n": "columns ['j6'] are not joints",
+             "pose,j1,j2,j3,j3,j4,j5\n0,1,2,3,3,4,5\n": "repeated columns ['j3']",
+             "pose,j1,j2,j3,j4,j5\n0,1,2,,4,5\n": "row 2, column j3: not a number"}
+    for k, (text, why) in enumerate(cases.items()):
+        f = tmp_path / f"p{k}.csv"
+        f.write_text(text)
+        with pytest.raises(DatasetError, match=re.escape(why)) as e:
+            read_configurations(f, arm)
+        assert "\n" not in str(e.value)
+    with pytest.raises(DatasetError, match="is a folder"):
+        read_configurations(tmp_path, arm)
+    f = tmp_path / "ok.csv"
+    f.write_text("j5,j4,j3,j2,j1\n5,4,3,2,1\n")                 # any order, pose optional
+    np.testing.assert_allclose(read_configurations(f, arm), np.radians([[1, 2, 3, 4, 5]]))

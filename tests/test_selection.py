@@ -374,3 +374,31 @@ def test_prior_tolerance_takes_units_or_the_arms():
                      ("-1,0.2", "positive")):
         with pytest.raises(ProbcalError, match=why):
             _tolerance(bad, mm_deg)
+
+
+def test_choice_texts_that_are_no_noise_or_joint_list_are_refused():
+    from probcal.choices import parse_deflection, parse_joint_sigma, parse_prior
+    from probcal.errors import ProbcalError
+    from probcal.units import Units
+    u = Units("mm", "deg")
+    for bad, why in (("1e300", "no joint-reading noise"), ("0", "positive")):
+        with pytest.raises(ProbcalError, match=why):
+            parse_joint_sigma(bad, u)
+    assert parse_joint_sigma("0.5mrad", u) == pytest.approx(5e-4)
+    with pytest.raises(ProbcalError, match="no manufacturing tolerance"):
+        parse_prior("1e300,1", u)
+    for bad, why in (("j4,,j2", "empty joint name"), ("auto,j4", "not both"),
+                     ("j4,j4", "twice"), (" , ", "names no joint")):
+        with pytest.raises(ProbcalError, match=why):
+            parse_deflection(bad)
+    assert parse_deflection(" j4, j2 ") == ("j4", "j2") and parse_deflection("auto") == "auto"
+
+
+def test_model_selection_without_open_loop_says_so():
+    from pathlib import Path
+
+    from probcal.dataset import load
+    from probcal.errors import ProbcalError
+    ds = load(Path(__file__).resolve().parents[1] / "datasets" / "sarcos1993")
+    with pytest.raises(ProbcalError, match="--methods must include open-loop"):
+        sel.select_model(ds, ["jmm"])

@@ -83,8 +83,8 @@ def _folds(args) -> int:
         (args.deflection or "").strip() == "auto"
     if not args.predictive_cv and (args.validation is not None or not selecting):
         raise ProbcalError(None, "--folds has no effect here: it is the cross-validation of "
-                                 "--model auto|prior or --joint-sigma auto without "
-                                 "--validation, or of --predictive-cv")
+                                 "--model auto|prior, --joint-sigma auto or --deflection auto "
+                                 "without --validation, or of --predictive-cv")
     return args.folds
 
 

@@ -188,7 +188,7 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
     tool_deflection = _tool_deflection(nominal, opts.tool_deflection, markers)
 
     tables, used_trackers, used_markers, sensor2base = {}, {}, {}, None
-    planned = _planned(nominal, opts.configurations)
+    planned = planned_configurations(nominal, opts.configurations)
     if "open-loop" in methods:
         name = dev.pose_tracker.name
         tables["poses"] = simulate_open_loop(
@@ -263,7 +263,7 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
                        truth_deflection=tool_deflection)
 
 
-def _planned(arm: Arm, configurations):
+def planned_configurations(arm: Arm, configurations):
     """The (N, n) open-loop configurations asked for (SI), checked against the arm's size
     and joint limits; None for random ones."""
     if configurations is None:
@@ -280,8 +280,8 @@ def _planned(arm: Arm, configurations):
         scale = arm.units.length_scale if joint.is_prismatic else arm.units.angle_scale
         unit = arm.units.length if joint.is_prismatic else arm.units.angle
         raise ProbcalError(None, f"simulate: configuration {k + 1}: {joint.name} = "
-                                 f"{q[k, j] / scale:.6g} {unit} is outside its limits "
-                                 f"[{lim[j, 0] / scale:.6g}, {lim[j, 1] / scale:.6g}] {unit}")
+                                 f"{q[k, j] / scale:.10g} {unit} is outside its limits "
+                                 f"[{lim[j, 0] / scale:.10g}, {lim[j, 1] / scale:.10g}] {unit}")
     return q
 
 
