@@ -165,17 +165,26 @@ def _dump_yaml(data) -> str:
                      allow_unicode=True, default_flow_style=False)
 
 
-def read_yaml(file: str | Path) -> Any:
-    """Parse a YAML file; DatasetError for a missing, unreadable, empty or invalid file."""
+def read_text(file: str | Path) -> str:
+    """A UTF-8 text file's contents (a byte-order mark dropped); DatasetError naming it
+    when it is missing, a folder, unreadable or not UTF-8."""
     file = Path(file)
     try:
-        text = file.read_text(encoding="utf-8-sig")
+        return file.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise DatasetError(file, "file not found") from None
+    except IsADirectoryError:
+        raise DatasetError(file, "is a folder, not a file") from None
     except UnicodeDecodeError:
         raise DatasetError(file, "not a UTF-8 text file") from None
     except OSError as e:
         raise DatasetError(file, f"cannot read: {e.strerror or e}") from None
+
+
+def read_yaml(file: str | Path) -> Any:
+    """Parse a YAML file; DatasetError for a missing, unreadable, empty or invalid file."""
+    file = Path(file)
+    text = read_text(file)
     try:
         data = yaml.load(text, Loader=_Loader)
     except yaml.MarkedYAMLError as e:

@@ -36,7 +36,7 @@ from scipy.linalg import solve_triangular
 
 from probcal.analysis.observability import (INDICES, PoseJacobians, index_from_eigenvalues,
                                             marker_transform, observability_indices, pose_jacobians)
-from probcal.dataset import QUAT, Dataset, Sensors, write_csv_atomic
+from probcal.dataset import QUAT, Dataset, Sensors, read_text, write_csv_atomic
 from probcal.errors import DatasetError, ProbcalError
 from probcal.model.arm import Arm, joint_scales
 from probcal.sensors import GaussianJoints, GaussianTracker
@@ -286,18 +286,11 @@ def read_configurations(path, arm: Arm) -> np.ndarray:
     than the header, a missing or non-numeric value is a DatasetError naming the file."""
     import csv
 
+    import io
+
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            rows = list(csv.reader(f))
-    except FileNotFoundError:
-        raise DatasetError(path, "no such file") from None
-    except IsADirectoryError:
-        raise DatasetError(path, "is a folder, not a CSV file of configurations") from None
-    except UnicodeDecodeError:
-        raise DatasetError(path, "not a UTF-8 text file") from None
-    except OSError as e:
-        raise DatasetError(path, f"cannot read: {e.strerror or e}") from None
+        rows = list(csv.reader(io.StringIO(read_text(path), newline="")))
     except csv.Error as e:
         raise DatasetError(path, f"not a readable CSV ({e})") from None
     rows = [r for r in rows if any(c.strip() for c in r)]

@@ -644,7 +644,7 @@ def test_cli_measures_a_design_plan_of_configurations(tmp_path, capsys):
                                                         "outside its limits"),
                        (["--configurations", str(plan), "--poses", "3"], "give one"),
                        (["--configurations", str(plan), "--methods", "cpa"], "no open-loop"),
-                       (["--configurations", str(tmp_path / "none.csv")], "no such file")):
+                       (["--configurations", str(tmp_path / "none.csv")], "file not found")):
         assert main(["simulate", "--arm", "puma560", "--out", str(tmp_path / "F")] + extra) == 2
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and why in err, err
