@@ -96,7 +96,29 @@ class Outcome:
             out.append(self.model.text(units))
         if self.deflection is not None:
             out.append(selection.deflection_text(self.deflection))
+        rounds = self.result.fit.get("choice_rounds")
+        if rounds:
+            out.append(rounds_text(rounds, units))
         return "\n".join(out)
+
+
+def rounds_text(rounds: list, units: Units) -> str:
+    """fit.yaml ``choice_rounds`` as aligned lines (the tables above are the chosen
+    round's)."""
+    w = max([len("model")] + [len(r["model"]) for r in rounds])
+    lines = ["rounds of choices: joint sigma and model chosen again with the deflecting "
+             "joints in the model", f"  {'round':>5}  {'joint sigma':>14}  {'model':<{w}} "
+                                    f"{'score':>10}  deflecting joints"]
+    for k, r in enumerate(rounds, start=1):
+        mark = "  <- chosen" if r["chosen"] else ""
+        lines.append(f"  {k:>5}  {r['joint_sigma']:>10.4g} {units.angle:<3}  "
+                     f"{r['model']:<{w}} {r['score_rmse']:>7.4g} {units.length:<2}  "
+                     f"{', '.join(r['deflection']) or 'none'}{mark}")
+    return "\n".join(lines)
+
+
+#: ``auto`` deflection with another ``auto`` choice: at most this many rounds of choices
+MAX_CHOICE_ROUNDS = 3
 
 
 def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
@@ -104,16 +126,92 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
     """Calibrate ``dataset`` as ``choices`` say (module docstring). ``validation``: the
     dataset to choose on (default: cross-validation); other keywords (robust, robust_k,
     max_iterations, reweight, wrench_span) go to :func:`probcal.calibration.calibrate`.
-    The result's fit.yaml records each choice and, with ``validation``, its score there."""
+    The result's fit.yaml records each choice and, with ``validation``, its score there.
+
+    With ``deflection="auto"`` and the joint sigma or the model also ``auto``, the first
+    round chooses the sigma and the model without deflection, whose unmodelled error then
+    dominates their scores; so while deflecting joints are chosen, the sigma and the model
+    are chosen again with them in the model and the joints again with the new rung, until
+    a round repeats its choices (at most :data:`MAX_CHOICE_ROUNDS`). The round with the
+    smallest score wins; fit.yaml ``choice_rounds`` lists every round."""
     from probcal import selection
-    from probcal.calibration import calibrate
 
     choices.check()
     kwargs = dict(kwargs)
-    if choices.deflection is not None and choices.deflection != "auto":
-        kwargs["deflection"] = list(choices.deflection)
     if choices.gravity is not None:
         kwargs["gravity"] = tuple(choices.gravity)
+    fixed = None if choices.deflection in (None, "auto") else list(choices.deflection)
+    iterate = choices.deflection == "auto" and (
+        choices.joint_sigma == "auto" or choices.model == "auto" or
+        (choices.model == "prior" and choices.prior is None))
+    rounds, seen, joints = [], set(), fixed
+    for _ in range(MAX_CHOICE_ROUNDS if iterate else 1):
+        done = _one_round(dataset, choices, methods, validation, kwargs, joints)
+        rounds.append(done)
+        key = done.key
+        if not iterate or not done.joints or key in seen or done.joints == tuple(joints or ()):
+            break                       # nothing to add, a repeat, or a fixed point
+        seen.add(key)
+        joints = list(done.joints)
+    best = min(rounds, key=lambda r: round(r.score, 12)) if len(rounds) > 1 else rounds[0]
+    result = best.result
+    if len(rounds) > 1:
+        units = dataset.arm.units
+        result.fit["choice_rounds"] = [r.entry(units, r is best) for r in rounds]
+        seconds = result.fit["seconds"]
+        seconds["with_selection"] = sum(r.seconds for r in rounds)
+    dataset, sigma_info, chosen, deflection_info = (best.dataset, best.sigma_info,
+                                                    best.chosen, best.deflection_info)
+    if result.deflection is not None:
+        kwargs["deflection"] = [dataset.arm.joints[j].name for j in result.deflection.joints]
+    if choices.predictive_cv:
+        result.fit["predictive_variance"] = selection.predictive_variance_factor(
+            dataset, result, methods, folds=choices.folds, **kwargs)
+    return Outcome(result=result, joint_sigma=sigma_info, model=chosen,
+                   deflection=deflection_info)
+
+
+@dataclass(eq=False)
+class _Round:
+    """One round of choices: the dataset with its joint sigma, the fit and the records."""
+
+    dataset: Dataset
+    result: object
+    sigma_info: dict | None
+    chosen: object
+    deflection_info: dict | None
+    joints: tuple                  # the deflecting joints chosen (names)
+    score: float                   # the last choice's score on data not fitted (SI)
+    seconds: float
+
+    @property
+    def key(self) -> tuple:
+        from probcal import selection
+        rung, _ = selection._candidate_of(self.result)
+        return (float(self.dataset.sensors.joints["sigma"]), rung, self.joints)
+
+    def entry(self, units: Units, chosen: bool) -> dict:
+        """fit.yaml's ``choice_rounds`` row (the dataset's units)."""
+        from probcal import selection
+        rung, _ = selection._candidate_of(self.result)
+        return {"joint_sigma": float(self.dataset.sensors.joints["sigma"]) / units.angle_scale,
+                "model": rung.label(units), "deflection": list(self.joints),
+                "score_rmse": self.score / units.length_scale, "chosen": bool(chosen)}
+
+
+def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
+               joints) -> _Round:
+    """The joint sigma, the model and the deflecting joints, each as ``choices`` say, with
+    ``joints`` (names or None) in the model while the first two are chosen."""
+    import time
+
+    from probcal import selection
+    from probcal.calibration import calibrate
+
+    t0 = time.perf_counter()
+    kwargs = dict(kwargs)
+    if joints:
+        kwargs["deflection"] = list(joints)
     folds = choices.folds
     sigma_info = None
     if choices.joint_sigma == "auto":
@@ -133,20 +231,25 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
             folds=folds,
             tolerances=[prior] if prior is not None else selection.DEFAULT_TOLERANCES,
             **kwargs)
+    score = float(chosen.table.loc[chosen.table["chosen"], "score_rmse"].iloc[0]) \
+        if chosen is not None else float("nan")
     deflection_info = None
+    chosen_joints = tuple(joints or ())
     if choices.deflection == "auto":
         rung, _ = selection._candidate_of(result)
         previous = result.fit
+        kwargs.pop("deflection", None)
         result, deflection_info = selection.select_deflection(
             dataset, rung, methods, validation=validation, folds=folds, **kwargs)
-        if "model_selection" in previous:               # the rung chosen without deflection
+        if "model_selection" in previous:               # the rung chosen before the joints
             result.fit["model_selection"] = previous["model_selection"]
         result.fit["deflection_selection"] = deflection_info
         seconds = result.fit["seconds"]
         seconds["with_selection"] = previous["seconds"].get(
             "with_selection", previous["seconds"]["total"]) + deflection_info["seconds"]
-        if result.deflection is not None:
-            kwargs["deflection"] = list(deflection_info["chosen"])
+        chosen_joints = tuple(deflection_info["chosen"])
+        step = [r for r in deflection_info["steps"] if r["joints"] == list(chosen_joints)]
+        score = step[-1]["score_rmse"] * dataset.arm.units.length_scale
     if validation is not None and (chosen is None or deflection_info is not None):
         result.fit["validation"] = selection.validation_score(result, validation)
     if choices.joint_sigma is not None:
@@ -157,11 +260,9 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
         seconds = result.fit["seconds"]                # the whole selection, both searches
         seconds["with_selection"] = seconds.get("with_selection", seconds["total"]) + \
             sigma_info["seconds"]
-    if choices.predictive_cv:
-        result.fit["predictive_variance"] = selection.predictive_variance_factor(
-            dataset, result, methods, folds=folds, **kwargs)
-    return Outcome(result=result, joint_sigma=sigma_info, model=chosen,
-                   deflection=deflection_info)
+    return _Round(dataset=dataset, result=result, sigma_info=sigma_info, chosen=chosen,
+                  deflection_info=deflection_info, joints=chosen_joints, score=score,
+                  seconds=time.perf_counter() - t0)
 
 
 # --- the command line's texts ----------------------------------------------------------

@@ -301,9 +301,10 @@ def read_configurations(path, arm: Arm) -> np.ndarray:
     if repeated:
         raise DatasetError(path, f"repeated columns {repeated}")
     missing = [n for n in arm.joint_names if n not in header]
-    if missing:
-        raise DatasetError(path, f"missing joint columns {missing} of arm {arm.name!r}")
     extra = [c for c in header if c not in arm.joint_names and c != "pose"]
+    if missing:
+        raise DatasetError(path, f"missing joint columns {missing} of arm {arm.name!r}"
+                           + (f" (it has {extra}, which are not)" if extra else ""))
     if extra:
         raise DatasetError(path, f"columns {extra} are not joints of arm {arm.name!r} (a "
                                  f"plan has pose and {', '.join(arm.joint_names)})")

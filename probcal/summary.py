@@ -46,8 +46,13 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     combined = set(fit.get("combined") or [])
     held = [n for n in dh.loc[~dh["identifiable"], "name"] if n not in combined]
     joint = [n for n in dh["name"] if n in combined]
+    reasons = fit.get("held") or {}
+    by_model = sum(1 for n in held if str(reasons.get(n, "")).startswith("held at nominal by "
+                                                                          "the model"))
+    why = "not identifiable from this data" if not by_model else (
+        f"{by_model} by the model, {len(held) - by_model} not identifiable from this data")
     lines.append(f"  parameters: {int(dh['identifiable'].sum())} DH estimated, {len(held)} held"
-                 f" (not identifiable from this data), "
+                 f" ({why}), "
                  + (f"{len(joint)} estimated only in combination with held ones (no std of "
                     f"their own), " if joint else "")
                  + f"{len(p) - len(dh) - len(defl)} frame parameters"

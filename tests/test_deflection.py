@@ -384,3 +384,27 @@ def test_a_term_the_poses_cannot_determine_is_held_at_zero_and_reported(tmp_path
                  "--deflection", "j2"]) == 0
     assert "deflection j2.backlash: held at 0 (not determined" in capsys.readouterr().out
     assert main(["evaluate", str(tmp_path / "R2"), str(tmp_path / "D")]) == 0
+
+
+def test_auto_deflection_with_auto_model_chooses_them_again_together():
+    """A tool deflection at j2 makes the deflection-free fits' error large, so the first
+    round of choices takes the flange rung (every rung scores alike under that error); the
+    model chosen again with j2 in it is the prior rung, which is consistent with the
+    stated noise and the truth; fit.yaml lists both rounds and which won."""
+    from probcal.analysis.consistency import trial_scores
+    from probcal.arms import builtin_arm
+    from probcal.choices import Choices, calibrate_with
+    from probcal.simulate import simulate
+    ds = simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 2, poses=60, markers=3,
+                  tool_deflection=(("j2", 0.02, 0.002),))
+    result = calibrate_with(ds, Choices(model="auto", deflection="auto", folds=3)).result
+    rounds = result.fit["choice_rounds"]
+    assert rounds[0]["model"] == "flange" and rounds[0]["chosen"] is False
+    best = [r for r in rounds if r["chosen"]]
+    assert len(best) == 1 and best[0]["model"].startswith("prior")
+    assert best[0]["deflection"] == ["j2"] and best[0]["score_rmse"] < 0.5 * rounds[0]["score_rmse"]
+    assert result.fit["model"]["name"] == "prior"
+    assert [result.arm.joints[j].name for j in result.deflection.joints] == ["j2"]
+    assert result.fit["p_value"] > 1e-3
+    scores = trial_scores(result.parameters, result.covariance, ds.truth_arm, result.arm)
+    assert scores["nees"] < 3 * scores["nees_dof"], scores

@@ -640,7 +640,7 @@ def test_cli_measures_a_design_plan_of_configurations(tmp_path, capsys):
     q_out = q[:2].copy()
     q_out[1, 2] = np.radians(500.0)
     write_configurations(bad, arm, q_out)
-    for extra, why in ((["--configurations", str(bad)], "configuration 2: j3 = 500 deg is "
+    for extra, why in ((["--configurations", str(bad)], "bad.csv: row 3: j3 = 500 deg is "
                                                         "outside its limits"),
                        (["--configurations", str(plan), "--poses", "3"], "give one"),
                        (["--configurations", str(plan), "--methods", "cpa"], "no open-loop"),

@@ -133,19 +133,31 @@ def test_the_documented_user_path_with_the_joint_sigma_chosen_on_validation(work
 
 
 def test_the_user_path_with_joint_deflection_beats_figaroh_on_every_held_out_session(work):
-    """--deflection auto (docs/deflection.md), after the user path's choices, adds arm_6
-    alone on the validation session; point 1 scored by the independent FK with the
-    folder's deflection.yaml applied is then below FIGAROH's full model on validation and
-    both confirmation sessions (3.07 / 2.83 / 2.44 mm), which probcal never saw."""
+    """--deflection auto (docs/deflection.md) with the user path's other choices: the first
+    round (joint sigma and model chosen without deflection) adds arm_6 to the flange rung;
+    chosen again with the joints in the model, the sigma drops to 0.25 mrad and the rung
+    becomes full, with arm_3 too; the best round on the validation session is the third.
+    Point 1 scored by the independent FK with the folder's deflection.yaml applied is then
+    well below FIGAROH's full model on validation and both confirmation sessions (3.07 /
+    2.83 / 2.44 mm), which probcal never saw."""
     res = calibrate(work, "train", "user-deflection", "--model", "auto", "--validation",
                     work / "validation", "--joint-sigma", "auto", "--deflection", "auto")
     fit = yaml.safe_load((res / "fit.yaml").read_text())
+    rounds = fit["choice_rounds"]
+    assert [(r["model"], r["deflection"]) for r in rounds] == [
+        ("flange", ["arm_6_joint"]), ("flange", ["arm_6_joint", "arm_3_joint"]),
+        ("full", ["arm_6_joint", "arm_3_joint"])]
+    assert [r["chosen"] for r in rounds] == [False, False, True]
+    scores = [r["score_rmse"] for r in rounds]
+    assert scores[2] == min(scores) and scores[0] == pytest.approx(2.983, abs=1e-3)
+    assert rounds[2]["joint_sigma"] == pytest.approx(np.degrees(2.5e-4))
     sel = fit["deflection_selection"]
-    assert sel["criterion"] == "validation" and sel["rung"] == "flange"
-    assert sel["chosen"] == ["arm_6_joint"]
+    assert sel["criterion"] == "validation" and sel["rung"] == "full"
+    assert sel["chosen"] == ["arm_6_joint", "arm_3_joint"]
     assert "arm_1_joint" not in sel["candidates"]         # a vertical axis: no moment
+    assert fit["model"]["name"] == "full"
     d = yaml.safe_load((res / "deflection.yaml").read_text())
-    assert list(d["joints"]) == ["arm_6_joint"]
+    assert sorted(d["joints"]) == ["arm_3_joint", "arm_6_joint"]
     # the benchmark's own FK with deflection.yaml equals probcal's prediction
     from probcal.analysis.metrics import heldout_errors
     from probcal.dataset import load
@@ -157,7 +169,7 @@ def test_the_user_path_with_joint_deflection_beats_figaroh_on_every_held_out_ses
     mine = bench.independent_p1(res, bench.DATA / bench.SESSIONS["validation"][0])
     assert np.allclose(mine, theirs[["ex", "ey", "ez"]].to_numpy(), atol=1e-9)
     rmse = bench.score(res)
-    assert all(v < f - 0.15 for v, f in zip(rmse[1:], FULL[1:])), rmse
+    assert all(v < f - 0.3 for v, f in zip(rmse[1:], FULL[1:])), rmse
     # the rigid part alone is not the calibrated model (the docs say so)
     rigid = work / "user-deflection-rigid"
     import shutil

@@ -158,7 +158,9 @@ def run_simulate(args) -> int:
             raise ProbcalError(None, "--poses and --configurations: give one (the plan's "
                                      "rows are the poses)")
         from probcal.design import read_configurations
-        sim["configurations"] = read_configurations(args.configurations, arm)
+        from probcal.simulate.experiment import planned_configurations
+        sim["configurations"] = planned_configurations(
+            arm, read_configurations(args.configurations, arm), file=args.configurations)
     report = batch_simulate(arm, args.methods, args.out, profile=args.profile, seeds=seeds,
                             simulate_options=sim, calibrate_options=_calibrate_options(args),
                             keep_results=args.keep_results, scheduler=args.scheduler,

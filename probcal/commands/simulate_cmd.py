@@ -141,7 +141,9 @@ def run(args) -> int:
             raise ProbcalError(None, "--poses and --configurations: give one (the plan's "
                                      "rows are the poses)")
         from probcal.design import read_configurations
-        kwargs["configurations"] = read_configurations(args.configurations, arm)
+        from probcal.simulate.experiment import planned_configurations
+        kwargs["configurations"] = planned_configurations(
+            arm, read_configurations(args.configurations, arm), file=args.configurations)
     held = None
     if args.holdout is None:
         ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)

@@ -263,9 +263,10 @@ def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
                        truth_deflection=tool_deflection)
 
 
-def planned_configurations(arm: Arm, configurations):
+def planned_configurations(arm: Arm, configurations, file=None):
     """The (N, n) open-loop configurations asked for (SI), checked against the arm's size
-    and joint limits; None for random ones."""
+    and joint limits; None for random ones. ``file``: the plan they were read from (its
+    errors then name it and its row, the header being row 1)."""
     if configurations is None:
         return None
     q = np.asarray(configurations, dtype=float)
@@ -279,7 +280,8 @@ def planned_configurations(arm: Arm, configurations):
         joint = arm.joints[j]
         scale = arm.units.length_scale if joint.is_prismatic else arm.units.angle_scale
         unit = arm.units.length if joint.is_prismatic else arm.units.angle
-        raise ProbcalError(None, f"simulate: configuration {k + 1}: {joint.name} = "
+        where = f"simulate: configuration {k + 1}" if file is None else f"row {k + 2}"
+        raise ProbcalError(file, f"{where}: {joint.name} = "
                                  f"{q[k, j] / scale:.10g} {unit} is outside its limits "
                                  f"[{lim[j, 0] / scale:.10g}, {lim[j, 1] / scale:.10g}] {unit}")
     return q
