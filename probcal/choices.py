@@ -105,6 +105,7 @@ class Outcome:
 def rounds_text(rounds: list, units: Units) -> str:
     """fit.yaml ``choice_rounds`` as aligned lines (the tables above are the chosen
     round's)."""
+    from probcal.selection import _length
     w = max([len("model")] + [len(r["model"]) for r in rounds])
     lines = ["rounds of choices: joint sigma and model chosen again with the deflecting "
              "joints in the model", f"  {'round':>5}  {'joint sigma':>14}  {'model':<{w}} "
@@ -112,7 +113,8 @@ def rounds_text(rounds: list, units: Units) -> str:
     for k, r in enumerate(rounds, start=1):
         mark = "  <- chosen" if r["chosen"] else ""
         lines.append(f"  {k:>5}  {r['joint_sigma']:>10.4g} {units.angle:<3}  "
-                     f"{r['model']:<{w}} {r['score_rmse']:>7.4g} {units.length:<2}  "
+                     f"{r['model']:<{w}} {_length(r['score_rmse'], units.length, 7)} "
+                     f"{units.length:<2}  "
                      f"{', '.join(r['deflection']) or 'none'}{mark}")
     return "\n".join(lines)
 
