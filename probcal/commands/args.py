@@ -47,3 +47,18 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text!r}")
     return v
+
+
+def plan(args, arm):
+    """``--configurations CSV`` (with ``--poses`` refused beside it) -> the plan's
+    configurations (SI), read and checked against ``arm``'s limits; None when not given."""
+    if args.configurations is None:
+        return None
+    from probcal.design import read_configurations
+    from probcal.errors import ProbcalError
+    from probcal.simulate.experiment import planned_configurations
+    if args.poses is not None:
+        raise ProbcalError(None, "--poses and --configurations: give one (the plan's rows "
+                                 "are the poses)")
+    return planned_configurations(arm, read_configurations(args.configurations, arm),
+                                  file=args.configurations)

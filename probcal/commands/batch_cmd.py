@@ -3,8 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from probcal.commands.args import positive_float
-from probcal.errors import ProbcalError
+from probcal.commands.args import plan, positive_float
 from probcal.simulate.profiles import PROFILES
 
 _EPILOG = """\
@@ -153,14 +152,9 @@ def run_simulate(args) -> int:
                              ("cpa_points", args.cpa_points)) if v is not None}
     if args.orientation:
         sim["orientation"] = True
-    if args.configurations is not None:
-        if args.poses is not None:
-            raise ProbcalError(None, "--poses and --configurations: give one (the plan's "
-                                     "rows are the poses)")
-        from probcal.design import read_configurations
-        from probcal.simulate.experiment import planned_configurations
-        sim["configurations"] = planned_configurations(
-            arm, read_configurations(args.configurations, arm), file=args.configurations)
+    planned = plan(args, arm)
+    if planned is not None:
+        sim["configurations"] = planned
     report = batch_simulate(arm, args.methods, args.out, profile=args.profile, seeds=seeds,
                             simulate_options=sim, calibrate_options=_calibrate_options(args),
                             keep_results=args.keep_results, scheduler=args.scheduler,

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from probcal.commands.args import nonnegative_int, positive_int, units as units_arg
+from probcal.commands.args import nonnegative_int, plan, positive_int, units as units_arg
 from probcal.errors import ProbcalError
 from probcal.simulate.profiles import PROFILES
 
@@ -136,14 +136,9 @@ def run(args) -> int:
         if value is not None and "open-loop" not in methods:
             raise ProbcalError(None, f"{opt}: the open-loop poses, but --methods has no "
                                      f"open-loop")
-    if args.configurations is not None:
-        if args.poses is not None:
-            raise ProbcalError(None, "--poses and --configurations: give one (the plan's "
-                                     "rows are the poses)")
-        from probcal.design import read_configurations
-        from probcal.simulate.experiment import planned_configurations
-        kwargs["configurations"] = planned_configurations(
-            arm, read_configurations(args.configurations, arm), file=args.configurations)
+    planned = plan(args, arm)
+    if planned is not None:
+        kwargs["configurations"] = planned
     held = None
     if args.holdout is None:
         ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)
