@@ -237,6 +237,10 @@ def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=Non
             write_result(result, out)
         row.update(_fit_fields(result))
         row["model"] = (result.fit.get("model") or {}).get("label", "full")
+        tol = result.fit.get("dh_prior")
+        if tol is not None:
+            row["model"] += (f", prior {tol['length']:.6g} {tol['length_unit']} / "
+                             f"{tol['angle']:.6g} {tol['angle_unit']}")
         if result.deflection is not None:
             row["deflection"] = "+".join(result.arm.joints[j].name
                                          for j in result.deflection.joints)

@@ -227,6 +227,11 @@ def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
     if choices.model == "full":
         # the plain calibration (its prior is an absolute prior)
         result = calibrate(dataset, methods, dh_prior_sigma=prior, **kwargs)
+        if prior is not None:
+            u = dataset.arm.units
+            result.fit["dh_prior"] = {"length": prior[0] / u.length_scale,
+                                      "angle": prior[1] / u.angle_scale,
+                                      "length_unit": u.length, "angle_unit": u.angle}
     else:
         result, chosen = selection.calibrate_model(
             dataset, choices.model, methods, tolerance=prior, validation=validation,

@@ -515,6 +515,10 @@ def model_line(result: Result, units: Units) -> str:
     """One line naming the model of a result (and its validation error, if scored)."""
     info = result.fit.get("model") or {"label": "full"}
     line = f"  model: {info['label']}"
+    tol = result.fit.get("dh_prior")
+    if tol is not None:
+        line += (f", with a prior of {tol['length']:.6g} {tol['length_unit']} / "
+                 f"{tol['angle']:.6g} {tol['angle_unit']} on every DH parameter")
     sel = result.fit.get("model_selection")
     if sel:
         how = (f"{sel['folds']}-fold cross-validation" if sel["criterion"] ==

@@ -457,3 +457,15 @@ def test_batch_refuses_choices_and_plans_that_no_dataset_or_seed_can_take(tmp_pa
     write_configurations(plan, arm, np.radians([[0, 0, 0, 0, 45.0]]))
     assert main(base + ["--out", str(tmp_path / "S2"), "--methods", "cpa"]) == 2
     assert not (tmp_path / "S1").exists() and not (tmp_path / "S2").exists()
+
+
+def test_an_absolute_prior_is_recorded_in_fit_yaml_and_the_summary(tmp_path):
+    import yaml
+    data = make_datasets(tmp_path, 1, poses=20)
+    batch_calibrate(data, tmp_path / "R", workers=0, progress=False,
+                    choices={"prior": "0.5mm,0.2deg"})
+    assert rows_of(tmp_path / "R")["model"].iloc[0] == "full, prior 0.0005 m / 0.2 deg"
+    fit = yaml.safe_load((tmp_path / "R" / "ds0" / "fit.yaml").read_text())
+    assert fit["dh_prior"] == {"length": pytest.approx(5e-4), "angle": pytest.approx(0.2),
+                               "length_unit": "m", "angle_unit": "deg"}
+    assert "model" not in fit or fit["model"]["name"] == "full"
