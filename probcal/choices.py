@@ -98,22 +98,25 @@ class Outcome:
             out.append(selection.deflection_text(self.deflection))
         rounds = self.result.fit.get("choice_rounds")
         if rounds:
-            out.append(rounds_text(rounds, units))
+            out.append(rounds_text(rounds, units, (self.deflection or {}).get("criterion")))
         return "\n".join(out)
 
 
-def rounds_text(rounds: list, units: Units) -> str:
+def rounds_text(rounds: list, units: Units, criterion: str | None = None) -> str:
     """fit.yaml ``choice_rounds`` as aligned lines (the tables above are the chosen
-    round's)."""
+    round's). ``criterion``: what the scores are ('validation' or 'cross-validation')."""
     from probcal.selection import _length
     w = max([len("model")] + [len(r["model"]) for r in rounds])
+    head = {"validation": "valid. RMSE", "cross-validation": "CV RMSE"}.get(criterion,
+                                                                              "score")
     lines = ["rounds of choices: joint sigma and model chosen again with the deflecting "
-             "joints in the model", f"  {'round':>5}  {'joint sigma':>14}  {'model':<{w}} "
-                                    f"{'score':>10}  deflecting joints"]
+             "joints in the model (a tie goes to the earlier round)",
+             f"  {'round':>5}  {'joint sigma':>14}  {'model':<{w}} {head:>11}  "
+             f"deflecting joints"]
     for k, r in enumerate(rounds, start=1):
         mark = "  <- chosen" if r["chosen"] else ""
         lines.append(f"  {k:>5}  {r['joint_sigma']:>10.4g} {units.angle:<3}  "
-                     f"{r['model']:<{w}} {_length(r['score_rmse'], units.length, 7)} "
+                     f"{r['model']:<{w}} {_length(r['score_rmse'], units.length, 8)} "
                      f"{units.length:<2}  "
                      f"{', '.join(r['deflection']) or 'none'}{mark}")
     return "\n".join(lines)
@@ -151,7 +154,8 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
         done = _one_round(dataset, choices, methods, validation, kwargs, joints)
         rounds.append(done)
         key = done.key
-        if not iterate or not done.joints or key in seen or done.joints == tuple(joints or ()):
+        if not iterate or not done.joints or key in seen or \
+                sorted(done.joints) == sorted(joints or ()):
             break                       # nothing to add, a repeat, or a fixed point
         seen.add(key)
         joints = list(done.joints)
@@ -190,7 +194,7 @@ class _Round:
     def key(self) -> tuple:
         from probcal import selection
         rung, _ = selection._candidate_of(self.result)
-        return (float(self.dataset.sensors.joints["sigma"]), rung, self.joints)
+        return (float(self.dataset.sensors.joints["sigma"]), rung, tuple(sorted(self.joints)))
 
     def entry(self, units: Units, chosen: bool) -> dict:
         """fit.yaml's ``choice_rounds`` row (the dataset's units)."""
@@ -240,6 +244,11 @@ def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
             **kwargs)
     score = float(chosen.table.loc[chosen.table["chosen"], "score_rmse"].iloc[0]) \
         if chosen is not None else float("nan")
+    if joints:                 # what the two searches had in their model (printed, kept)
+        if sigma_info is not None:
+            sigma_info["deflection"] = list(joints)
+        if chosen is not None:
+            chosen.deflection = tuple(joints)
     deflection_info = None
     chosen_joints = tuple(joints or ())
     if choices.deflection == "auto":

@@ -248,21 +248,29 @@ class Selection:
     validation: str | None = None
     variance_factor: float = 1.0
     fits: dict = field(default_factory=dict, repr=False)   # Candidate -> full-data Result
+    failed: dict = field(default_factory=dict)             # Candidate -> why it has no fit
+    deflection: tuple = ()            # joints deflected in every candidate (rounds of choices)
 
     def to_dict(self, units: Units) -> dict:
         """fit.yaml's ``model_selection`` mapping, lengths in ``units``."""
         L = units.length_scale
         rows = []
+        why = {c.label(units): m for c, m in self.failed.items()}
         for _, r in self.table.iterrows():
-            rows.append({"model": str(r["model"]), "rung": str(r["rung"]),
-                         "dh_estimated": int(r["dh_estimated"]),
-                         "train_rmse": _num(r["train_rmse"] / L),
-                         "score_rmse": _num(r["score_rmse"] / L),
-                         "chosen": bool(r["chosen"])})
+            row = {"model": str(r["model"]), "rung": str(r["rung"]),
+                   "dh_estimated": None if not np.isfinite(r["dh_estimated"])
+                   else int(r["dh_estimated"]),
+                   "train_rmse": _num(r["train_rmse"] / L),
+                   "score_rmse": _num(r["score_rmse"] / L),
+                   "chosen": bool(r["chosen"])}
+            if str(r["model"]) in why:
+                row["failed"] = why[str(r["model"])]
+            rows.append(row)
         return {"criterion": self.criterion, "folds": self.folds,
                 "validation": self.validation, "score": "RMS marker position error of "
                 "poses not fitted", "length_unit": units.length,
                 "variance_factor": _num(self.variance_factor),
+                **({"deflection": list(self.deflection)} if self.deflection else {}),
                 "chosen": self.chosen.label(units), "candidates": rows}
 
     def text(self, units: Units) -> str:
@@ -272,10 +280,16 @@ class Selection:
                 "cross-validation" else f"validation on {self.validation}")
         head = "CV RMSE" if self.criterion == "cross-validation" else "valid. RMSE"
         width = max(len(str(m)) for m in self.table["model"])
-        lines = [f"model selection: {what} (variance factor {self.variance_factor:.3g})",
+        with_ = f", deflecting {', '.join(self.deflection)}" if self.deflection else ""
+        lines = [f"model selection: {what} (variance factor {self.variance_factor:.3g}"
+                 f"{with_})",
                  f"  {'model':<{width}}  {'DH est.':>7}  {'train RMSE':>10}  {head:>11}"]
+        why = {c.label(units): m for c, m in self.failed.items()}
         for _, r in self.table.iterrows():
             mark = "  <- chosen" if r["chosen"] else ""
+            if str(r["model"]) in why:
+                lines.append(f"  {r['model']:<{width}}  not fitted: {why[str(r['model'])]}")
+                continue
             lines.append(f"  {r['model']:<{width}}  {int(r['dh_estimated']):>7}  "
                          f"{_length(r['train_rmse'] / L, units.length, 7)} {units.length:<2}  "
                          f"{_length(r['score_rmse'] / L, units.length, 8)} {units.length:<2}{mark}")
@@ -327,33 +341,46 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
                                           f"{differ}")
 
     fits: dict[Candidate, Result] = {}
+    failed: dict[Candidate, str] = {}     # a candidate that cannot be fitted is not chosen
+
+    def fit(cand, **kw):
+        try:
+            fits[cand] = fit_candidate(dataset, cand, methods, **kw, **kwargs)
+        except ProbcalError as e:
+            failed[cand] = e.message
+
     vf = 1.0
     order = sorted(cands, key=lambda c: c.rung in ("prior", "flange"))   # the full fit first
     full = Candidate("full")
     for cand in order:
         needs_full = cand.rung == "prior" or (cand.rung == "flange" and flange_start is None)
-        if needs_full and full not in fits:
-            fits[full] = fit_candidate(dataset, full, methods, **kwargs)
+        if needs_full and full not in fits and full not in failed:
+            fit(full)
+        if needs_full and full in failed:
+            failed.setdefault(cand, "it starts from the full model, which was not fitted")
+            continue
         if cand.rung == "prior" and vf == 1.0:
             s0 = variance_factor(fits[full])
             vf = s0 if np.isfinite(s0) and s0 > 1.0 else 1.0
-        if cand in fits:
+        if cand in fits or cand in failed:
             continue
         start = (flange_start or fits[full]) if cand.rung == "flange" else None
-        fits[cand] = fit_candidate(dataset, cand, methods, variance_factor=vf, start=start,
-                                   **kwargs)
+        fit(cand, variance_factor=vf, start=start)
+        if cand in failed:
+            continue
         if start is not None:               # "before" means the nominal arm, registered
             for key in ("chi2_measurements_before", "position_rms_before"):
                 fits[cand].fit[key] = start.fit[key]
 
-    scores = {}
+    scores = {c: float("nan") for c in failed}
     if validation is not None:
         where = f"{vfile or 'validation'}/poses.csv"
         for cand in cands:
-            scores[cand] = _rmse(position_errors(fits[cand], validation.poses, where))
+            if cand in fits:
+                scores[cand] = _rmse(position_errors(fits[cand], validation.poses, where))
     else:
         fold = pose_folds(dataset.poses, folds)
-        errs: dict[Candidate, list] = {c: [] for c in cands}
+        errs: dict[Candidate, list] = {c: ([] if c in fits else None) for c in cands}
         for k in range(folds):
             train = replace(dataset, poses=dataset.poses[fold != k].reset_index(drop=True))
             test = dataset.poses[fold == k].reset_index(drop=True)
@@ -373,7 +400,9 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
 
     finite = [c for c in cands if np.isfinite(scores[c])]
     if not finite:
-        raise CalibrationError(file, "no candidate model could be scored")
+        why = "; ".join(f"{c.label(dataset.arm.units)}: {m}" for c, m in failed.items())
+        raise CalibrationError(file, "no candidate model could be scored"
+                               + (f" ({why})" if why else ""))
     best = min(finite, key=lambda c: (round(scores[c], 12), cands.index(c)))
     units = dataset.arm.units
     table = pd.DataFrame({
@@ -381,16 +410,17 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
         "rung": [c.rung for c in cands],
         "tolerance_length": [np.nan if c.tolerance is None else c.tolerance[0] for c in cands],
         "tolerance_angle": [np.nan if c.tolerance is None else c.tolerance[1] for c in cands],
-        "dh_estimated": [int(fits[c].identifiability.free.sum()) for c in cands],
+        "dh_estimated": [float(fits[c].identifiability.free.sum()) if c in fits else np.nan
+                         for c in cands],
         "train_rmse": [fits[c].fit["position_rms_after"].get("open-loop", np.nan)
-                       for c in cands],
+                       if c in fits else np.nan for c in cands],
         "score_rmse": [scores[c] for c in cands],
         "chosen": [c == best for c in cands],
     })
     return Selection(criterion="validation" if validation is not None else "cross-validation",
                      table=table, chosen=best, folds=None if validation is not None else folds,
                      validation=None if validation is None else (vfile or "validation"),
-                     variance_factor=vf, fits=fits)
+                     variance_factor=vf, fits=fits, failed=failed)
 
 
 def calibrate_model(dataset: Dataset, model: str = "full", methods=None, *,
@@ -478,6 +508,11 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
         raise CalibrationError(file, f"--folds must be between 2 and the number of poses "
                                      f"({n_poses}), got {folds}")
     t0 = time.perf_counter()
+    if result.deflection is not None and not kwargs.get("deflection"):
+        # the result's own deflecting joints (not given: the folds would fit them rigid)
+        kwargs["deflection"] = [result.nominal_arm.joints[j].name
+                                for j in result.deflection.joints]
+        kwargs.setdefault("gravity", tuple(result.deflection.gravity))
     cand, vf = _candidate_of(result)
     fold = pose_folds(dataset.poses, folds)
     d2 = []
@@ -553,18 +588,21 @@ def select_joint_sigma(dataset: Dataset, methods=None, *, rung: str = "full",
     t0 = time.perf_counter()
     units = dataset.arm.units
     stated = float(dataset.sensors.joints["sigma"])
-    rows, best = [], None
+    rows, best, last_failure = [], None, ""
     for sigma in sigmas:
         value = stated if sigma is None else float(sigma)
-        sel = select_model(with_joint_sigma(dataset, value), methods, validation=validation,
-                           folds=folds, rungs=(rung,), **kwargs)
-        score = float(sel.table["score_rmse"].iloc[0])
+        try:
+            sel = select_model(with_joint_sigma(dataset, value), methods,
+                               validation=validation, folds=folds, rungs=(rung,), **kwargs)
+            score = float(sel.table["score_rmse"].iloc[0])
+        except CalibrationError as e:                 # not fitted at this sigma
+            score, last_failure = float("nan"), e.message
         rows.append({"joint_sigma": value / units.angle_scale, "stated": sigma is None,
                      "score_rmse": _num(score / units.length_scale)})
         if np.isfinite(score) and (best is None or score < best[1] - 1e-12):
             best = (value, score)
     if best is None:
-        raise CalibrationError(dataset.path, "no joint sigma could be scored")
+        raise CalibrationError(dataset.path, f"no joint sigma could be scored ({last_failure})")
     for r in rows:
         r["chosen"] = bool(np.isclose(r["joint_sigma"] * units.angle_scale, best[0]))
     info = {"criterion": "validation" if validation is not None else "cross-validation",
@@ -579,7 +617,8 @@ def joint_sigma_text(info: dict) -> str:
     """The joint-sigma table of :func:`select_joint_sigma` as aligned lines."""
     what = (f"{info['folds']}-fold cross-validation" if info["criterion"] ==
             "cross-validation" else "validation")
-    lines = [f"joint-reading sigma: {what}, model {info['rung']}",
+    with_ = f", deflecting {', '.join(info['deflection'])}" if info.get("deflection") else ""
+    lines = [f"joint-reading sigma: {what}, model {info['rung']}{with_}",
              f"  {'joint sigma':>14}  {'RMSE':>10}"]
     for r in info["candidates"]:
         tag = " (stated)" if r["stated"] else ""

@@ -402,3 +402,38 @@ def test_model_selection_without_open_loop_says_so():
     ds = load(Path(__file__).resolve().parents[1] / "datasets" / "sarcos1993")
     with pytest.raises(ProbcalError, match="--methods must include open-loop"):
         sel.select_model(ds, ["jmm"])
+
+
+def test_a_candidate_that_cannot_be_fitted_is_listed_not_chosen(monkeypatch):
+    """A rung whose fit fails (the optimizer cannot improve on its start: seen with the
+    prior rung on deflected open loop + CPA) no longer aborts the selection: the table
+    says why, fit.yaml's row has `failed`, and another rung is chosen."""
+    from probcal.errors import CalibrationError
+    from probcal.units import Units
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 1, poses=30)
+    real = sel.fit_candidate
+
+    def failing(dataset, cand, *a, **k):
+        if cand.rung == "prior":
+            raise CalibrationError(None, "the optimizer could not improve (a test)")
+        return real(dataset, cand, *a, **k)
+
+    monkeypatch.setattr(sel, "fit_candidate", failing)
+    s = sel.select_model(ds, folds=3)
+    assert s.chosen.rung != "prior" and all(c.rung == "prior" for c in s.failed)
+    text = s.text(Units("m", "deg"))
+    assert "not fitted: the optimizer could not improve (a test)" in text
+    rows = s.to_dict(Units("m", "deg"))["candidates"]
+    failed = [r for r in rows if "failed" in r]
+    assert len(failed) == len(sel.DEFAULT_TOLERANCES)
+    assert all(r["score_rmse"] is None and not r["chosen"] for r in failed)
+
+
+def test_the_predictive_check_keeps_the_results_deflection_by_default():
+    from probcal.choices import Choices, calibrate_with
+    ds = simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 3, poses=40, markers=2,
+                  tool_deflection=(("j2", 0.02, 0.002),))
+    result = calibrate_with(ds, Choices(deflection=("j2",))).result
+    a = sel.predictive_variance_factor(ds, result, folds=3)
+    b = sel.predictive_variance_factor(ds, result, folds=3, deflection=["j2"])
+    assert a["factor"] == pytest.approx(b["factor"], rel=1e-9)
