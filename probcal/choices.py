@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 from probcal.dataset import Dataset
 from probcal.errors import ProbcalError
+from probcal.selection import MODELS
 from probcal.units import Units
 
-MODELS = ("auto", "frames", "offsets", "flange", "full", "prior")
 #: rad: a joint-reading sigma above this is taken for a wrong unit (28.6 deg)
 MAX_JOINT_SIGMA = 0.5
 

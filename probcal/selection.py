@@ -251,11 +251,15 @@ class Selection:
     failed: dict = field(default_factory=dict)             # Candidate -> why it has no fit
     deflection: tuple = ()            # joints deflected in every candidate (rounds of choices)
 
+    def _why_not_fitted(self, units: Units) -> dict:
+        """Table label -> why that candidate has no fit."""
+        return {c.label(units): m for c, m in self.failed.items()}
+
     def to_dict(self, units: Units) -> dict:
         """fit.yaml's ``model_selection`` mapping, lengths in ``units``."""
         L = units.length_scale
         rows = []
-        why = {c.label(units): m for c, m in self.failed.items()}
+        why = self._why_not_fitted(units)
         for _, r in self.table.iterrows():
             row = {"model": str(r["model"]), "rung": str(r["rung"]),
                    "dh_estimated": None if not np.isfinite(r["dh_estimated"])
@@ -284,7 +288,7 @@ class Selection:
         lines = [f"model selection: {what} (variance factor {self.variance_factor:.3g}"
                  f"{with_})",
                  f"  {'model':<{width}}  {'DH est.':>7}  {'train RMSE':>10}  {head:>11}"]
-        why = {c.label(units): m for c, m in self.failed.items()}
+        why = self._why_not_fitted(units)
         for _, r in self.table.iterrows():
             mark = "  <- chosen" if r["chosen"] else ""
             if str(r["model"]) in why:

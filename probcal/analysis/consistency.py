@@ -235,6 +235,32 @@ def consistency_table(rows: Iterable[dict] | pd.DataFrame, level: float = 0.99) 
     return pd.DataFrame(out, columns=columns)
 
 
+def _error_columns(df: pd.DataFrame) -> list[str]:
+    """Parameter names with both ``err.<name>`` and ``std.<name>`` columns."""
+    return [c[len("err."):] for c in df.columns
+            if c.startswith("err.") and f"std.{c[len('err.'):]}" in df.columns]
+
+
+def _error_and_std(df: pd.DataFrame, name: str):
+    """(error, std, scored) arrays of one parameter over the rows; scored where both are
+    finite and the std positive (not identifiable in that trial otherwise)."""
+    e = pd.to_numeric(df[f"err.{name}"], errors="coerce").to_numpy(dtype=float)
+    s = pd.to_numeric(df[f"std.{name}"], errors="coerce").to_numpy(dtype=float)
+    return e, s, np.isfinite(e) & np.isfinite(s) & (s > 0)
+
+
+def normalized_errors(rows: Iterable[dict] | pd.DataFrame) -> pd.DataFrame:
+    """``z = err.p / std.p`` (trials x parameters) of the ``ok`` rows; NaN where a
+    parameter was not identifiable in a trial. Parameters never scored are left out."""
+    df = _frame(rows)
+    z = {}
+    for n in _error_columns(df):
+        e, s, ok = _error_and_std(df, n)
+        if ok.any():
+            z[n] = np.where(ok, e / np.where(ok, s, 1.0), np.nan)
+    return pd.DataFrame(z, index=df.index)
+
+
 def parameter_coverage(rows: Iterable[dict] | pd.DataFrame) -> pd.DataFrame:
     """Per DH parameter over Monte Carlo rows with ``err.<name>``, ``std.<name>`` columns
     (status ``ok`` rows; trials where the parameter is not identifiable are skipped).
@@ -243,13 +269,9 @@ def parameter_coverage(rows: Iterable[dict] | pd.DataFrame) -> pd.DataFrame:
     when consistent), coverage_1sigma, coverage_2sigma.
     """
     df = _frame(rows)
-    names = [c[len("err."):] for c in df.columns
-             if c.startswith("err.") and f"std.{c[len('err.'):]}" in df.columns]
     out = []
-    for n in names:
-        e = pd.to_numeric(df[f"err.{n}"], errors="coerce").to_numpy(dtype=float)
-        s = pd.to_numeric(df[f"std.{n}"], errors="coerce").to_numpy(dtype=float)
-        ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
+    for n in _error_columns(df):
+        e, s, ok = _error_and_std(df, n)
         if not ok.any():
             out.append({"name": n, "trials": 0})
             continue

@@ -15,23 +15,10 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from probcal.analysis.consistency import normalized_errors, parameter_coverage
 from probcal.errors import ProbcalError
 
-
-def normalized_errors(summary: pd.DataFrame) -> pd.DataFrame:
-    """``z = err.p / std.p`` (trials x parameters) of the ``ok`` rows; NaN where a
-    parameter was not identifiable in a trial. Parameters never estimated are left out."""
-    ok = summary[summary["status"].astype(str) == "ok"]
-    names = [c[len("err."):] for c in summary.columns if c.startswith("err.")]
-    z = {}
-    for n in names:
-        e = pd.to_numeric(ok[f"err.{n}"], errors="coerce").to_numpy(float)
-        s = pd.to_numeric(ok[f"std.{n}"], errors="coerce").to_numpy(float)
-        v = np.where(np.isfinite(e) & np.isfinite(s) & (s > 0), e / np.where(s > 0, s, 1.0),
-                     np.nan)
-        if np.isfinite(v).any():
-            z[n] = v
-    return pd.DataFrame(z, index=ok.index)
+__all__ = ["monte_carlo_figure", "normalized_errors"]
 
 
 def monte_carlo_figure(summary: pd.DataFrame, title: str = ""):
@@ -61,8 +48,9 @@ def monte_carlo_figure(summary: pd.DataFrame, title: str = ""):
     ax1.set_title("normalized errors", fontsize=9)
     ax1.legend(fontsize=7)
 
-    n = z.notna().sum().to_numpy()
-    ratio = np.sqrt(np.nanmean(z.to_numpy(float) ** 2, axis=0))     # RMS z: bias counts
+    per = parameter_coverage(summary).set_index("name").loc[list(z.columns)]
+    n = per["trials"].to_numpy(float)
+    ratio = np.sqrt(per["mean_z2"].to_numpy(float))                 # RMS z: bias counts
     lo = np.sqrt(stats.chi2.ppf(0.025, n) / n)
     hi = np.sqrt(stats.chi2.ppf(0.975, n) / n)
     pos = np.arange(len(z.columns))
