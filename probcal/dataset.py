@@ -746,6 +746,44 @@ def _check_pose_rows(pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:
                                  f"ids)")
 
 
+#: marker positions that spread more than this many times the farthest the arm and its
+#: nominal markers can reach are in another length unit than arm.yaml (mm data, m arm);
+#: poses.csv markers that spread less than this share of it are too (m data, mm arm)
+SPREAD_FACTOR = 10.0
+SPREAD_SHARE = 0.01
+
+
+def _check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file) -> None:
+    """Each marker's positions (SI) lie within the arm's reach of the base: the largest
+    distance from their centre is at most ``2 (sum_j hypot(a_j, |d_j| + travel_j) + |m|)``
+    (travel: a prismatic joint's largest reading; m: the nominal marker offset). Beyond
+    :data:`SPREAD_FACTOR` times that, or in poses.csv within :data:`SPREAD_SHARE` of it
+    without the travel (circles may be small), the length unit is wrong."""
+    def reach(with_travel: bool) -> float:
+        return sum(float(np.hypot(j.a, abs(j.d) + (float(np.abs(table[j.name]).max())
+                                                   if j.is_prismatic and with_travel else 0.0)))
+                   for j in arm.joints)
+
+    far, near = reach(True), reach(False)
+    s, unit = arm.units.length_scale, arm.units.length
+    for (tracker, marker), rows in table.groupby(["tracker", "marker"], sort=False):
+        P = rows[["x", "y", "z"]].to_numpy(dtype=float)
+        spread = float(np.linalg.norm(P - P.mean(axis=0), axis=1).max())
+        offset = float(np.linalg.norm(frames.markers.get(str(marker), np.eye(4))[:3, 3]))
+        bound = 2.0 * (far + offset)
+        if spread > SPREAD_FACTOR * max(bound, 1e-3):
+            raise DatasetError(file, f"marker {marker!r} positions lie up to {spread / s:.4g} "
+                                     f"{unit} from their centre, but the arm and marker reach "
+                                     f"at most {bound / s:.4g} {unit}: positions in another "
+                                     f"length unit than arm.yaml's ({unit})?")
+        bound = 2.0 * (near + offset)
+        if file.name == "poses.csv" and len(rows) > 2 and spread < SPREAD_SHARE * bound:
+            raise DatasetError(file, f"marker {marker!r} positions lie at most {spread / s:.4g} "
+                                     f"{unit} from their centre over all poses, though the arm "
+                                     f"and marker reach {bound / s:.4g} {unit}: positions in "
+                                     f"another length unit than arm.yaml's ({unit})?")
+
+
 def read_csv_checked(file: Path, **kwargs) -> pd.DataFrame:
     """``pandas.read_csv(file, **kwargs)`` with one-line DatasetErrors for an empty,
     malformed or unreadable file and for a header without data rows."""
@@ -907,6 +945,9 @@ def load(path: str | Path) -> Dataset:
                 frames.trackers.setdefault(str(name), np.eye(4))
             for name in pd.unique(tables[k]["marker"]):
                 frames.markers.setdefault(str(name), np.eye(4))
+    for k in ("poses", "circles"):
+        if k in tables:
+            _check_position_scale(tables[k], arm, frames, root / f"{k}.csv")
     if "wrenches" in tables and frames.ft_sensor is None:
         frames.ft_sensor = np.eye(4)
 

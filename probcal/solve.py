@@ -178,7 +178,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     iterations += optimizer.iterations()
     t_opt = time.perf_counter()
     rows = sum(_rows_per_method(problem).values())
-    if optimizer.error() * 2.0 > 1e4 * max(rows, 1) and optimizer.iterations() == 0:
+    if optimizer.error() * 2.0 > 1e4 * max(rows, 1) and iterations == 0:
         raise CalibrationError(file, f"the optimizer could not improve on the initial values "
                                      f"(whitened residual RMS {np.sqrt(2 * optimizer.error() / rows):.3g}); "
                                      f"check the nominal model, units and sensors.yaml")

@@ -332,6 +332,16 @@ CASES = {
                                "poses_csv": bad_row(POSES, 3, "j1", "1000")}, "poses.csv",
                               ["data row 3: 1000 deg is outside the limits of joint 'j1', "
                                "[-100, 100] deg", "wrong unit"]),
+    "positions in metres, arm in mm": (
+        {"poses_csv": POSES.replace("1000,0,0,1", "1.0,0,0,1").replace("1000,5,0", "1.0,0.005,0")
+         .replace("2,3,4,0", "1.002,0.003,0.004,0") + "2,45,50,2,1.001,0.001,0,1,0,0,0,t1,m1\n"},
+        "poses.csv", ["marker 'm1' positions lie at most", "over all poses",
+                      "another length unit than arm.yaml's (mm)"]),
+    "positions in micrometres": ({"poses_csv": bad_row(POSES, 1, "x", "1000000")}, "poses.csv",
+                                 ["marker 'm1' positions lie up to", "reach at most",
+                                  "another length unit than arm.yaml's (mm)"]),
+    "circle far beyond reach": ({"circles_csv": bad_row(CIRCLES, 2, "x", "1e7")}, "circles.csv",
+                                ["marker 'circles' positions lie up to", "another length unit"]),
     "pose rows disagree": ({"poses_csv": bad_row(POSES, 2, "j1", "120")}, "poses.csv",
                            ["pose 0: joint 'j1' reads 120 at data row 2 but 90 at data row 1",
                             "other ids"]),

@@ -437,3 +437,20 @@ def test_the_predictive_check_keeps_the_results_deflection_by_default():
     a = sel.predictive_variance_factor(ds, result, folds=3)
     b = sel.predictive_variance_factor(ds, result, folds=3, deflection=["j2"])
     assert a["factor"] == pytest.approx(b["factor"], rel=1e-9)
+
+
+def test_the_prior_rung_fits_deflected_open_loop_and_cpa(tmp_path):
+    """Open loop + CPA of an arm whose tool deflects at j2: the rigid prior-rung fit has
+    a large residual at its optimum, and its tight solve takes no step after the loose
+    one (the axis-tie continuation). That is not a failure to improve on the initial
+    values (it was reported as one); the fit is written, and its reweighted chi-square is
+    consistent."""
+    D, R = tmp_path / "D", tmp_path / "R"
+    assert main(["simulate", "--arm", "puma560", "--methods", "open-loop,cpa", "--markers",
+                 "3", "--poses", "60", "--seed", "4", "--out", str(D),
+                 "--tool-deflection", "j2=0.02,0.002"]) == 0
+    assert main(["calibrate", str(D), "--model", "prior", "--prior", "0.3mm,0.15deg",
+                 "--out", str(R)]) == 0
+    fit = yaml.safe_load((R / "fit.yaml").read_text())
+    assert fit["model"]["name"] == "prior"
+    assert fit["p_value"] > 1e-4
