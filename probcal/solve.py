@@ -24,6 +24,7 @@ from probcal.spatial import matrix_to_rpy
 
 POSE_FIELDS = ("x", "y", "z", "roll", "pitch", "yaw")
 LOOSE_TIES = 1e3      # CPA axis ties this many times looser for the first, continuation solve
+ROBUST_LAMBDA_MAX = 1e12  # LM damping bound with a robust kernel (GTSAM default 1e5)
 
 
 @dataclass
@@ -158,6 +159,12 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(1e-10)
     params.setAbsoluteErrorTol(1e-12)
+    if robust is not None:
+        # the robust residual s(e) r has the cost's exact Jacobian (RobustRows), whose
+        # Gauss-Newton model overshoots where rho is far from quadratic (Cauchy outliers):
+        # LM then needs more damping than GTSAM's default bound of 1e5 allows, or it stops
+        # at its start
+        params.setlambdaUpperBound(ROBUST_LAMBDA_MAX)
     start = problem.values
     iterations = 0
     if start_values is not None and set(start_values.keys()) == set(start.keys()):

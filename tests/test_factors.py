@@ -297,3 +297,140 @@ def test_point_group_jacobians_and_shared_joint_noise():
         C = 1e-4 * np.eye(3 * M) + Jq @ np.diag(sq ** 2) @ Jq.T
         np.testing.assert_allclose(r2[i] @ r2[i], raw[i] @ np.linalg.solve(C, raw[i]),
                                    rtol=1e-6)
+
+
+def test_last_evaluation_answers_repeated_values_from_its_cache():
+    """A factor asked again at the same values (LM's error, then its linearization there)
+    computes the residual once and the Jacobians once; new values compute both afresh."""
+    from probcal.factors.common import LastEvaluation
+    calls = []
+
+    def residual(v):
+        return lambda: calls.append(("r", v)) or np.full(2, v)
+
+    def linearized(v):
+        return lambda: calls.append(("J", v)) or (np.full(2, v), [np.eye(2) * v])
+
+    cache, H = LastEvaluation(), [None]
+    assert (cache.answer(b"1", None, residual(1.0), linearized(1.0), 2, [2]) == 1.0).all()
+    assert (cache.answer(b"1", None, residual(1.0), linearized(1.0), 2, [2]) == 1.0).all()
+    assert (cache.answer(b"1", H, residual(1.0), linearized(1.0), 2, [2]) == 1.0).all()
+    assert (cache.answer(b"1", H, residual(1.0), linearized(1.0), 2, [2]) == 1.0).all()
+    assert calls == [("r", 1.0), ("J", 1.0)]
+    assert (cache.answer(b"2", H, residual(2.0), linearized(2.0), 2, [2]) == 2.0).all()
+    assert (H[0] == 2.0 * np.eye(2)).all() and calls[-1] == ("J", 2.0)
+    assert (cache.answer(b"1", None, residual(1.0), linearized(1.0), 2, [2]) == 1.0).all()
+    assert calls[-1] == ("r", 1.0) and len(calls) == 4
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+def test_robust_jacobians_are_the_robust_residuals_own(kernel):
+    """With a robust kernel every factor's Jacobian is that of its scaled residual
+    s(e) r (central differences), the derivative of s included: scaling the Jacobian by s
+    alone made LM stop off the robust cost's minimum. The kernel's k is the median
+    whitened norm, so measurements sit on both sides of it."""
+    from dataclasses import replace as with_
+    from probcal.factors.pose_tracker import PointGroupBatch, group_residuals
+    from probcal.factors.wrench import span_residuals
+    rng = np.random.default_rng(41)
+    arm = random_arm(rng)
+    q = rng.normal(size=(6, arm.n))
+    Ttb, Tm = random_pose(rng), random_pose(rng, 0.1)
+
+    def median_k(values, rows):
+        return float(np.median(np.linalg.norm(values.reshape(rows, -1), axis=1)))
+
+    # pose factor, with orientations
+    b = PoseBatch(q, rng.normal(size=(6, 3)), so3_exp(rng.normal(size=(6, 3))), 0.5, 0.5,
+                  np.zeros(arm.n))
+    b = with_(b, robust=kernel, robust_k=median_k(pose_residuals(arm, b, Ttb, Tm, False), 6))
+    r, (Jp, Jt, Jm) = pose_residuals(arm, b, Ttb, Tm)
+    close(Jp, num_params(lambda a: pose_residuals(a, b, Ttb, Tm, False), arm))
+    close(Jt, num_pose(lambda T: pose_residuals(arm, b, T, Tm, False), Ttb))
+    close(Jm, num_pose(lambda T: pose_residuals(arm, b, Ttb, T, False), Tm))
+    # point group
+    pts = 0.1 * rng.normal(size=(2, 3))
+    g = PointGroupBatch(q, rng.normal(size=(6, 2, 3)), 0.5, np.zeros(arm.n))
+    g = with_(g, robust=kernel, robust_k=median_k(group_residuals(arm, g, Ttb, pts, False), 6))
+    r, (Jp, Jt, J0, J1) = group_residuals(arm, g, Ttb, pts)
+    close(Jp, num_params(lambda a: group_residuals(a, g, Ttb, pts, False), arm))
+    close(Jt, num_pose(lambda T: group_residuals(arm, g, T, pts, False), Ttb))
+    close(J1, num_vec(lambda x: group_residuals(arm, g, Ttb, np.stack([pts[0], x]), False),
+                      pts[1]))
+    # circle and line
+    C = random_pose(rng)
+    for line in (False, True):
+        c = SweepPoints(rng.normal(size=(8, 3)), 0.3, line=line)
+        c = with_(c, robust=kernel, robust_k=median_k(circle_residuals(c, C, 0.7, False), 8))
+        r, blocks = circle_residuals(c, C, 0.7)
+        close(blocks[0], num_pose(lambda T: circle_residuals(c, T, 0.7, False), C))
+        if not line:
+            close(blocks[1], num_vec(lambda x: circle_residuals(c, C, x[0], False),
+                                     np.array([0.7])))
+    # wrench factor, with the trials' wrenches as variables
+    q0, S, cc = rng.normal(size=arm.n), random_pose(rng), rng.normal(size=arm.n)
+    w = rng.normal(size=(5, 6))
+    wb = WrenchBatch(rng.normal(size=(5, arm.n)), w + 0.1, 0.5, 0.5, 0.05,
+                     whitener=np.eye(arm.n) / 0.5)
+    wb = with_(wb, robust=kernel,
+               robust_k=median_k(wrench_residuals(arm, wb, q0, S, cc, False, wrench=w), 5))
+    r, (Jp, Js, Jc, Jq, Jw) = wrench_residuals(arm, wb, q0, S, cc, wrench=w)
+    close(Jp, num_params(lambda a: wrench_residuals(a, wb, q0, S, cc, False, wrench=w), arm))
+    close(Js, num_pose(lambda T: wrench_residuals(arm, wb, q0, T, cc, False, wrench=w), S))
+    close(Jc, num_vec(lambda x: wrench_residuals(arm, wb, q0, S, x, False, wrench=w), cc))
+    close(Jw, num_vec(lambda x: wrench_residuals(arm, wb, q0, S, cc, False, wrench=x),
+                      w.reshape(-1)))
+    # the 5-DOF span factor
+    arm5 = random_arm(rng, 5)
+    q5, K = rng.normal(size=5), 3
+    w0, lam = rng.normal(size=6), rng.normal(size=(K, 5))
+    sb = WrenchBatch(rng.normal(size=(K, 5)), rng.normal(size=(K, 6)), 0.3, 0.5, 0.05)
+    sb = with_(sb, robust=kernel, robust_k=median_k(
+        span_residuals(arm5, sb, q5, S, cc[:5], w0, lam, False), K))
+    r, (Jp, Js, Jc, Jq, Jw0, Jl) = span_residuals(arm5, sb, q5, S, cc[:5], w0, lam)
+    close(Jp, num_params(lambda a: span_residuals(a, sb, q5, S, cc[:5], w0, lam, False), arm5))
+    close(Jw0, num_vec(lambda x: span_residuals(arm5, sb, q5, S, cc[:5], x, lam, False), w0))
+    close(Jl, num_vec(lambda x: span_residuals(arm5, sb, q5, S, cc[:5], w0, x.reshape(K, -1),
+                                               False), lam.reshape(-1)))
+
+
+def test_robust_fit_stops_at_the_robust_costs_minimum():
+    """A tracker registered from points with outliers under Huber and Cauchy kernels:
+    GTSAM's LM over the factor ends where the robust cost sum rho(e_i) is smallest
+    (scipy's minimize of that cost from there finds nothing lower, and the gradient
+    sum psi(e)/e J^T r vanishes)."""
+    from scipy.optimize import minimize
+    from probcal.solve import ROBUST_LAMBDA_MAX
+    rng = np.random.default_rng(8)
+    arm = Arm("one", (Joint("j1", a=0.3, alpha=0.0),))
+    q = rng.uniform(-3, 3, size=(40, 1))
+    Ttb, Tm = random_pose(rng), make_transform(np.eye(3), [0.05, 0.02, 0.0])
+    p = (Ttb @ kin.forward(arm, q) @ Tm)[:, :3, 3] + rng.normal(0, 1e-3, (40, 3))
+    p[:4] += 0.05 * rng.normal(size=(4, 3))                         # 4 outliers of ~50 sigma
+    point = np.array([0.05, 0.02, 0.0])
+    layout = ParamLayout(arm, np.zeros(arm.n_params, dtype=bool))
+    for kernel, k in (("huber", 1.345), ("cauchy", 2.0)):
+        b = PoseBatch(q, p, None, 1e-3, 0.0, np.zeros(1), robust=kernel, robust_k=k)
+        f = make_pose_factor(layout, b, [None], gtsam.symbol("t", 0), gtsam.symbol("m", 0))
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(f)
+        v = gtsam.Values()
+        v.insert(gtsam.symbol("t", 0), gtsam.Pose3(Ttb).retract(0.01 * rng.normal(size=6)))
+        v.insert(gtsam.symbol("m", 0), point)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-14)
+        params.setAbsoluteErrorTol(1e-14)
+        params.setMaxIterations(200)
+        params.setlambdaUpperBound(ROBUST_LAMBDA_MAX)           # as probcal.solve does
+        est = gtsam.LevenbergMarquardtOptimizer(graph, v, params).optimize()
+        T0, m0 = est.atPose3(gtsam.symbol("t", 0)), est.atPoint3(gtsam.symbol("m", 0))
+
+        def cost(x):
+            T = T0.retract(x[:6]).matrix()
+            Tmk = make_transform(np.eye(3), m0 + x[6:])
+            return 0.5 * np.sum(pose_residuals(arm, b, T, Tmk, False) ** 2)
+
+        assert cost(np.zeros(9)) == pytest.approx(graph.error(est), rel=1e-12)
+        better = minimize(cost, np.zeros(9), method="BFGS", options={"gtol": 1e-10})
+        assert better.fun >= cost(np.zeros(9)) - 1e-9 * cost(np.zeros(9)), kernel
+        assert np.abs(better.x[:3]).max() < 1e-5 and np.abs(better.x[3:]).max() < 1e-7, kernel

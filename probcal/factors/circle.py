@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from probcal.factors.common import ParamLayout, robust_scale, set_jacobians
+from probcal.factors.common import ParamLayout, RobustRows, set_jacobians
 from probcal.model import kinematics as kin
 from probcal.spatial import cross, skew
 
@@ -49,21 +49,20 @@ def circle_residuals(batch: SweepPoints, circle2tracker, radius, jacobians=True)
         r = c[:, :2] / batch.sigma
     else:
         r = np.stack([c[:, 2], rho - radius], axis=1) / batch.sigma
-    s = robust_scale(batch.robust, np.linalg.norm(r, axis=1), batch.robust_k)
-    r *= s[:, None]
+    robust = RobustRows(batch.robust, r, batch.robust_k)
     if not jacobians:
-        return r.reshape(-1)
+        return robust.residual.reshape(-1)
     # c' = c - omega x c - v  ->  dc/domega = [c]x, dc/dv = -I
     dc = np.concatenate([skew(c), -np.broadcast_to(np.eye(3), c.shape + (3,))], axis=2)
     if batch.line:
-        J = dc[:, :2] * (s / batch.sigma)[:, None, None]
-        return r.reshape(-1), [J.reshape(-1, 6)]
+        J = robust.apply(dc[:, :2] / batch.sigma)
+        return robust.residual.reshape(-1), [J.reshape(-1, 6)]
     rho_s = np.maximum(rho, 1e-12)
     drad = (c[:, 0, None] * dc[:, 0] + c[:, 1, None] * dc[:, 1]) / rho_s[:, None]
-    J = np.stack([dc[:, 2], drad], axis=1) * (s / batch.sigma)[:, None, None]
+    J = robust.apply(np.stack([dc[:, 2], drad], axis=1) / batch.sigma)
     Jr = np.zeros((len(c), 2, 1))
-    Jr[:, 1, 0] = -s / batch.sigma
-    return r.reshape(-1), [J.reshape(-1, 6), Jr.reshape(-1, 1)]
+    Jr[:, 1, 0] = -1.0 / batch.sigma
+    return robust.residual.reshape(-1), [J.reshape(-1, 6), robust.apply(Jr).reshape(-1, 1)]
 
 
 def make_circle_factor(batch: SweepPoints, circle_key: int, radius_key: int | None):

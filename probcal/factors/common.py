@@ -82,23 +82,59 @@ def pose3_matrix(values: gtsam.Values, key: int) -> np.ndarray:
 
 
 # --- robust kernels, per measurement ---------------------------------------------------
-def robust_scale(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
-    """Scale s(e) for whitened measurement norms ``e`` so that ``(s e)^2 = 2 rho(e)``.
+def _rho2_psi(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """``2 rho(e)`` and ``psi(e) = rho'(e)`` of the kernel (e > 0)."""
+    if kind == "huber":
+        return (np.where(e <= k, e * e, 2.0 * k * e - k * k), np.minimum(e, k))
+    if kind == "cauchy":
+        return k * k * np.log1p((e / k) ** 2), e / (1.0 + (e / k) ** 2)
+    raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
 
-    Multiplying a measurement's whitened residual (and its Jacobian rows) by ``s`` makes
-    the factor's squared error the robust cost ``sum 2 rho(e_i)``; the Jacobian of ``s`` is
-    neglected, as in iteratively reweighted least squares.
-    """
+
+def robust_scale(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
+    """Scale s(e) for whitened measurement norms ``e`` so that ``(s e)^2 = 2 rho(e)``:
+    a measurement's whitened residual times ``s`` makes the factor's squared error the
+    robust cost ``sum 2 rho(e_i)``. Its Jacobian: :class:`RobustRows`."""
     if kind is None:
         return np.ones_like(e)
     e = np.maximum(e, 1e-12)
-    if kind == "huber":
-        rho2 = np.where(e <= k, e * e, 2.0 * k * e - k * k)
-    elif kind == "cauchy":
-        rho2 = k * k * np.log1p((e / k) ** 2)
-    else:
-        raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
+    rho2, _ = _rho2_psi(kind, e, k)
     return np.sqrt(rho2) / e
+
+
+class RobustRows:
+    """A robust kernel on N measurements' whitened residual rows ``rw`` (N, m).
+
+    ``residual``: ``s(e) rw`` with ``e = |rw|`` and ``(s e)^2 = 2 rho(e)``; ``apply(J)``:
+    its exact Jacobian ``(s I + (s'(e) / e) rw rw^T) J`` from the whitened Jacobian rows
+    ``J`` (N, m, p). With the derivative of ``s`` kept, Levenberg-Marquardt stops where
+    the robust cost is stationary, ``sum_i psi(e_i) / e_i J_i^T rw_i = 0``; scaling ``J`` by
+    ``s`` alone stops where ``sum s_i^2 J_i^T rw_i = 0``, which weights outliers up to
+    twice (Huber) or many times (Cauchy) what the cost does.
+    """
+
+    def __init__(self, kind: str | None, rw: np.ndarray, k: float):
+        self.rw = rw
+        self.s = np.ones(len(rw))
+        self.c = None
+        if kind is not None:
+            e = np.maximum(np.linalg.norm(rw, axis=1), 1e-12)
+            rho2, psi = _rho2_psi(kind, e, k)
+            g = np.sqrt(rho2)
+            self.s = g / e
+            self.c = (psi / g - self.s) / (e * e)       # s'(e) / e; 0 where rho is quadratic
+
+    @property
+    def residual(self) -> np.ndarray:
+        return self.rw * self.s[:, None]
+
+    def apply(self, J: np.ndarray) -> np.ndarray:
+        """Whitened Jacobian rows (N, m, p) -> the robust residual's (N, m, p)."""
+        if self.c is None:
+            return J
+        rJ = np.einsum("nm,nmp->np", self.rw, J)                  # rw^T J per measurement
+        correction = (self.c[:, None] * self.rw)[:, :, None] * rJ[:, None, :]
+        return self.s[:, None, None] * J + correction
 
 
 def robust_weight(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
@@ -111,6 +147,32 @@ def robust_weight(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
     if kind == "cauchy":
         return 1.0 / (1.0 + (e / k) ** 2)
     raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
+
+
+class LastEvaluation:
+    """GTSAM asks a factor for the same values more than once (LM: the error of a new
+    estimate, then its linearization there; solve: the residual table, the error,
+    Marginals). Keeps the last values' residual and Jacobian blocks, keyed by a stamp of
+    those values (bytes of everything the factor reads)."""
+
+    def __init__(self):
+        self.stamp = None
+        self.r = None
+        self.blocks = None
+
+    def answer(self, stamp, H, residual, linearized, m: int, dims) -> np.ndarray:
+        """The residual at ``stamp``, with the Jacobians into ``H`` when GTSAM asks:
+        ``residual()`` gives the residual alone, ``linearized()`` (residual, blocks)."""
+        if stamp != self.stamp:
+            self.stamp, self.r, self.blocks = stamp, None, None
+        if H is None:
+            if self.r is None:
+                self.r = residual()
+            return self.r
+        if self.blocks is None:
+            self.r, self.blocks = linearized()
+        set_jacobians(H, self.blocks, m, dims)
+        return self.r
 
 
 def batch_whitener(cov: np.ndarray) -> np.ndarray:

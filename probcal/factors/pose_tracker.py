@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from probcal.factors.common import ParamLayout, batch_whitener, robust_scale, set_jacobians
+from probcal.factors.common import LastEvaluation, ParamLayout, RobustRows, batch_whitener
 from probcal.model import kinematics as kin
 from probcal.spatial import skew, so3_log, so3_right_jacobian_inv
 
@@ -98,10 +98,9 @@ def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=T
     else:                                                            # exact joint readings
         w_diag = 1.0 / np.sqrt(base_var)
         rw = r * w_diag
-    s = robust_scale(batch.robust, np.linalg.norm(rw, axis=1), batch.robust_k)
-    rw *= s[:, None]
+    robust = RobustRows(batch.robust, rw, batch.robust_k)
     if not jacobians:
-        return rw.reshape(-1)
+        return robust.residual.reshape(-1)
     om, v0 = kin.param_twists(arm, q, F)
     P = om.shape[1]
     J_par = np.empty((N, k, P))
@@ -119,17 +118,15 @@ def pose_residuals(arm, batch: PoseBatch, base2tracker, marker2last, jacobians=T
     else:
         J_mk = Rtb @ R0n                                             # (N, 3, 3)
     if eiv:
-        Ws = W * s[:, None, None]
-        out = [Ws @ J_par, Ws @ J_trk, Ws @ J_mk]
-        J_q = Ws @ np.swapaxes(Jq, 1, 2) if joint_jacobian else None
+        out = [W @ J_par, W @ J_trk, W @ J_mk]
+        J_q = W @ np.swapaxes(Jq, 1, 2) if joint_jacobian else None
     else:
-        ws = (s[:, None] * w_diag)[:, :, None]
-        out = [J_par * ws, J_trk * ws, J_mk * ws]
-        J_q = np.swapaxes(Jq, 1, 2) * ws if joint_jacobian else None
-    blocks = [b.reshape(N * k, -1) for b in out]
+        out = [J_par * w_diag[:, None], J_trk * w_diag[:, None], J_mk * w_diag[:, None]]
+        J_q = np.swapaxes(Jq, 1, 2) * w_diag[:, None] if joint_jacobian else None
+    blocks = [robust.apply(b).reshape(N * k, -1) for b in out]
     if joint_jacobian:
-        blocks.append(J_q)
-    return rw.reshape(-1), blocks
+        blocks.append(robust.apply(J_q))
+    return robust.residual.reshape(-1), blocks
 
 
 def make_pose_factor(layout: ParamLayout, batch: PoseBatch, dh_keys: list[int | None],
@@ -150,12 +147,10 @@ def make_pose_factor(layout: ParamLayout, batch: PoseBatch, dh_keys: list[int | 
         keys.append(e_key)
         dims.append(D.shape[2])
 
-    # GTSAM asks for the same values more than once (LM: the error of a new estimate,
-    # then its linearization; solve: the residual table, the error, Marginals): keep the
-    # last values' frames (they depend on the DH parameters and deflection only),
-    # residual and Jacobians.
-    last = {"params": None, "F": None, "stamp": None, "arm": None, "r": None, "blocks": None,
-            "batch": batch}
+    # the last values' frames (they depend on the DH parameters and deflection only) and
+    # their residual and Jacobians (LastEvaluation)
+    last = {"params": None, "F": None, "batch": batch}
+    cache = LastEvaluation()
 
     def error(this, values, H):
         free = [None] * arm.n
@@ -170,29 +165,24 @@ def make_pose_factor(layout: ParamLayout, batch: PoseBatch, dh_keys: list[int | 
             Tm[:3, 3] = values.atPoint3(marker_key)
         e = values.atVector(keys[-1]) if D is not None else np.zeros(0)
         geometry = params.tobytes() + e.tobytes()
-        stamp = (geometry, Ttb.tobytes(), Tm.tobytes())
-        if stamp != last["stamp"]:
+        if geometry != last["params"]:
             cur = arm.with_params(params)
-            if geometry != last["params"]:
-                b = batch if D is None else replace(batch, q=batch.q + D @ e)
-                last.update(params=geometry, F=kin.frames(cur, b.q), batch=b)
-            last.update(stamp=stamp, arm=cur, r=None, blocks=None)
-        b = last["batch"]
-        if H is None:
-            if last["r"] is None:
-                last["r"] = pose_residuals(last["arm"], b, Ttb, Tm, jacobians=False,
-                                           F=last["F"])
-            return last["r"]
-        if last["blocks"] is None:
-            r, (J_par, J_trk, J_mk, *J_q) = pose_residuals(last["arm"], b, Ttb, Tm,
+            b = batch if D is None else replace(batch, q=batch.q + D @ e)
+            last.update(params=geometry, F=kin.frames(cur, b.q), batch=b, arm=cur)
+
+        def linearized():
+            r, (J_par, J_trk, J_mk, *J_q) = pose_residuals(last["arm"], last["batch"], Ttb, Tm,
                                                            F=last["F"],
                                                            joint_jacobian=D is not None)
             blocks = [J_par[:, c] for c in cols] + [J_trk, J_mk]
             if D is not None:
                 blocks.append((J_q[0] @ D).reshape(m, -1))
-            last.update(r=r, blocks=blocks)
-        set_jacobians(H, last["blocks"], m, dims)
-        return last["r"]
+            return r, blocks
+
+        return cache.answer((geometry, Ttb.tobytes(), Tm.tobytes()), H,
+                            lambda: pose_residuals(last["arm"], last["batch"], Ttb, Tm,
+                                                   jacobians=False, F=last["F"]),
+                            linearized, m, dims)
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)
 
@@ -254,27 +244,24 @@ def group_residuals(arm, batch: PointGroupBatch, base2tracker, points, jacobians
         W = batch_whitener(cov)                                       # (N, 3M, 3M)
     else:
         W = np.broadcast_to(np.diag(1.0 / np.sqrt(var)), (N, 3 * M, 3 * M))
-    rw = np.einsum("nij,nj->ni", W, r)
-    s = robust_scale(batch.robust, np.linalg.norm(rw, axis=1), batch.robust_k)
-    rw = rw * s[:, None]
+    robust = RobustRows(batch.robust, np.einsum("nij,nj->ni", W, r), batch.robust_k)
     if not jacobians:
-        return rw.reshape(-1)
+        return robust.residual.reshape(-1)
     om, v0 = kin.param_twists(arm, q, F)                              # (N, P, 3)
     J_par = (np.einsum("nps,nmsi->nmip", om, S) + np.swapaxes(v0, 1, 2)[:, None])
     J_par = np.einsum("ij,nmjp->nmip", Rtb, J_par).reshape(N, 3 * M, -1)
     J_trk = np.concatenate([-Rtb @ S, np.broadcast_to(Rtb, (N, M, 3, 3))], axis=3)
     J_trk = J_trk.reshape(N, 3 * M, 6)
-    Ws = W * s[:, None, None]
-    out = [Ws @ J_par, Ws @ J_trk]
+    out = [W @ J_par, W @ J_trk]
     RtR = Rtb @ R0n                                                   # (N, 3, 3)
     for m in range(M):
         J_m = np.zeros((N, 3 * M, 3))
         J_m[:, 3 * m:3 * m + 3] = RtR
-        out.append(Ws @ J_m)
-    blocks = [b.reshape(N * 3 * M, -1) for b in out]
+        out.append(W @ J_m)
+    blocks = [robust.apply(b).reshape(N * 3 * M, -1) for b in out]
     if joint_jacobian:
-        blocks.append(Ws @ np.swapaxes(Jq, 1, 2))
-    return rw.reshape(-1), blocks
+        blocks.append(robust.apply(W @ np.swapaxes(Jq, 1, 2)))
+    return robust.residual.reshape(-1), blocks
 
 
 def make_group_factor(layout: ParamLayout, batch: PointGroupBatch, dh_keys: list[int | None],
@@ -294,30 +281,34 @@ def make_group_factor(layout: ParamLayout, batch: PointGroupBatch, dh_keys: list
         keys.append(e_key)
         dims.append(D.shape[2])
     last = {"params": None, "F": None, "batch": batch}
+    cache = LastEvaluation()
 
     def error(this, values, H):
         free = [None] * arm.n
         for j, key in zip(joints, keys):
             free[j] = values.atVector(key)
         params = layout.full_params(free)
-        cur = arm.with_params(params)
         e = values.atVector(keys[-1]) if D is not None else np.zeros(0)
         geometry = params.tobytes() + e.tobytes()
         if geometry != last["params"]:
+            cur = arm.with_params(params)
             b = batch if D is None else replace(batch, q=batch.q + D @ e)
-            last.update(params=geometry, F=kin.frames(cur, b.q), batch=b)
-        b = last["batch"]
+            last.update(params=geometry, F=kin.frames(cur, b.q), batch=b, arm=cur)
         Ttb = values.atPose3(tracker_key).matrix()
         pts = np.array([values.atPoint3(k) for k in marker_keys])
-        if H is None:
-            return group_residuals(cur, b, Ttb, pts, jacobians=False, F=last["F"])
-        r, blocks = group_residuals(cur, b, Ttb, pts, F=last["F"],
-                                    joint_jacobian=D is not None)
-        J_par, J_trk, *J_mk = blocks[:2 + len(marker_keys)]
-        out = [J_par[:, c] for c in cols] + [J_trk, *J_mk]
-        if D is not None:
-            out.append((blocks[-1] @ D).reshape(m, -1))
-        set_jacobians(H, out, m, dims)
-        return r
+
+        def linearized():
+            r, blocks = group_residuals(last["arm"], last["batch"], Ttb, pts, F=last["F"],
+                                        joint_jacobian=D is not None)
+            J_par, J_trk, *J_mk = blocks[:2 + len(marker_keys)]
+            out = [J_par[:, c] for c in cols] + [J_trk, *J_mk]
+            if D is not None:
+                out.append((blocks[-1] @ D).reshape(m, -1))
+            return r, out
+
+        return cache.answer((geometry, Ttb.tobytes(), pts.tobytes()), H,
+                            lambda: group_residuals(last["arm"], last["batch"], Ttb, pts,
+                                                    jacobians=False, F=last["F"]),
+                            linearized, m, dims)
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)

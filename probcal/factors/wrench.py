@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from probcal.factors.common import ParamLayout, robust_scale, set_jacobians
+from probcal.factors.common import ParamLayout, RobustRows, set_jacobians
 from probcal.model import kinematics as kin
 from probcal.spatial import cross, skew
 
@@ -79,11 +79,9 @@ def wrench_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True
     r = batch.tau - c[None, :] - Jw
     W = batch.whitener if batch.whitener is not None else \
         wrench_whitener(arm, batch, q0, sensor2base)           # (n, n)
-    rw = r @ W.T
-    s = robust_scale(batch.robust, np.linalg.norm(rw, axis=1), batch.robust_k)
-    rw *= s[:, None]
+    robust = RobustRows(batch.robust, r @ W.T, batch.robust_k)
     if not jacobians:
-        return rw.reshape(-1)
+        return robust.residual.reshape(-1)
     K = len(r)
 
     def chain_derivative(om_k, v_k, first_link):
@@ -107,16 +105,15 @@ def wrench_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True
     d_sen[:, :, :3] = -(np.einsum("js,tsk->tjk", v0, df0_dw) + np.einsum("js,tsk->tjk", om, dm0_dw))
     d_sen[:, :, 3:] = -np.einsum("js,tsk->tjk", om, dm0_dv)
     d_c = -np.broadcast_to(np.eye(n), (K, n, n))
-    Ws = W[None] * s[:, None, None]
-    out = [b.reshape(K * n, -1) for b in (Ws @ d for d in (d_par, d_sen, d_c, d_q))]
+    out = [robust.apply(W[None] @ d).reshape(K * n, -1) for d in (d_par, d_sen, d_c, d_q)]
     if wrench is not None:
         JF = kin.geometric_jacobian(arm, q0[None, :], sensor2base)[0]     # (6, n)
-        blocks = -Ws @ JF.T                                               # (K, n, 6)
+        blocks = robust.apply(np.broadcast_to(-W @ JF.T, (K, n, 6)))      # (K, n, 6)
         J_w = np.zeros((K * n, 6 * K))
         for i in range(K):                                                # block diagonal
             J_w[i * n:(i + 1) * n, 6 * i:6 * i + 6] = blocks[i]
         out.append(J_w)
-    return rw.reshape(-1), out
+    return robust.residual.reshape(-1), out
 
 
 def span_batches(arm, batch: WrenchBatch, q0, sensor2base) -> list[WrenchBatch]:
@@ -217,10 +214,9 @@ def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobia
     r_t = (batch.tau - c[None, :] - w @ J) / batch.torque_sigma       # (K, n)
     r_w = (batch.wrench - w) / sw                                     # (K, 6)
     r = np.concatenate([r_t, r_w], axis=1)                            # (K, n + 6)
-    s = robust_scale(batch.robust, np.linalg.norm(r, axis=1), batch.robust_k)
-    r = r * s[:, None]
+    robust = RobustRows(batch.robust, r, batch.robust_k)
     if not jacobians:
-        return r.reshape(-1)
+        return robust.residual.reshape(-1)
     # d(J^T w)/d(.) at fixed w: the static-wrench factor's derivatives (unit whitener)
     raw = WrenchBatch(np.zeros((K, n)), w, 1.0, 0.0, 0.0, whitener=np.eye(n))
     _, (A_par, A_sen, _, A_q) = wrench_residuals(arm, raw, q0, sensor2base, np.zeros(n))
@@ -246,7 +242,7 @@ def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobia
     def rows(A, D):
         """Stack torque rows (-d(J^T w) - J^T D) / sigma_tau and wrench rows -D / sigma_w."""
         top = (A.reshape(K, n, -1) - np.einsum("in,kip->knp", J, D)) / batch.torque_sigma
-        return np.concatenate([top, -D / sw[None, :, None]], axis=1) * s[:, None, None]
+        return robust.apply(np.concatenate([top, -D / sw[None, :, None]], axis=1))
 
     blocks = [rows(A_par, D_par), rows(A_sen, D_sen), rows(A_q, D_q)]
     d_c = np.zeros((K, n + 6, n))
@@ -258,9 +254,9 @@ def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobia
     for i in range(K):
         d_lam[i, :, n * i:n * i + n] = per
     out = [b.reshape(K * (n + 6), -1) for b in
-           (blocks[0], blocks[1], d_c * s[:, None, None], blocks[2],
-            d_w0 * s[:, None, None], d_lam * s[:, None, None])]
-    return r.reshape(-1), out
+           (blocks[0], blocks[1], robust.apply(d_c), blocks[2], robust.apply(d_w0),
+            robust.apply(d_lam))]
+    return robust.residual.reshape(-1), out
 
 
 def make_span_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key, c_key,
