@@ -39,6 +39,7 @@ import io
 import json
 import math
 import os
+import re
 import sys
 import time
 from contextlib import contextmanager
@@ -268,6 +269,9 @@ def choice_texts(**given) -> dict:
         raise ProbcalError(None, f"unknown choices {unknown} (known: "
                                  f"{', '.join(CHOICE_TEXTS)})")
     out = {k: v for k, v in given.items() if v is not None and v != CHOICE_TEXTS[k]}
+    for k in ("prior", "joint_sigma"):
+        if isinstance(out.get(k), str):
+            out[k] = _canonical_quantities(out[k])
     from probcal.units import SI
     choices = read_choices(out, SI)
     choices.check()
@@ -281,6 +285,20 @@ def choice_texts(**given) -> dict:
         if out["folds"] == 5:
             del out["folds"]                   # the default: batch.yaml records it as absent
     return out
+
+
+def _canonical_quantities(text: str) -> str:
+    """``" 0.50mrad"`` -> ``"0.5mrad"``, ``"1.0mm, 0.50deg"`` -> ``"1mm,0.5deg"``: one
+    spelling of each quantity list, so that batch.yaml matches a rerun that writes the
+    same values otherwise. A text that is not a quantity list is kept (parsed later)."""
+    parts = []
+    for part in text.split(","):
+        m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([a-z]*)\s*", part)
+        try:
+            parts.append(f"{float(m.group(1)):.12g}{m.group(2)}")
+        except (AttributeError, ValueError):
+            return text
+    return ",".join(parts)
 
 
 def read_choices(texts: dict, units):
@@ -545,7 +563,20 @@ def _locked(out: Path):
         f.close()
 
 
-def _check_settings(out: Path, kind: str, settings: dict) -> None:
+def _setting_text(v) -> str:
+    """A batch.yaml setting as the command line would say it: none, a, b, k=v."""
+    if v is None:
+        return "none"
+    if isinstance(v, (list, tuple)):
+        return ",".join(map(str, v)) or "none"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}={_setting_text(x)}" for k, x in v.items()) or "none"
+    return str(v)
+
+
+def _check_settings(out: Path, kind: str, settings: dict) -> dict | None:
+    """A ProbcalError when the folder's batch.yaml holds other settings; the mapping to
+    write there when it has none yet (None when it has these)."""
     file = out / SETTINGS
     new = _plain({"kind": kind, "settings": settings})
     if file.exists():
@@ -556,13 +587,13 @@ def _check_settings(out: Path, kind: str, settings: dict) -> None:
                 diff = [f"it holds a batch {old.get('kind') if isinstance(old, dict) else '?'} run"]
             else:
                 o, n = old.get("settings") or {}, new["settings"]
-                diff = [f"{k} was {o.get(k)!r}, now {n.get(k)!r}"
+                diff = [f"{k} was {_setting_text(o.get(k))}, now {_setting_text(n.get(k))}"
                         for k in sorted(set(o) | set(n)) if o.get(k) != n.get(k)]
             raise ProbcalError(file, f"this folder holds a batch run with other settings "
                                      f"({'; '.join(diff)[:300]}); use another --out or the "
                                      f"same settings")
-    else:
-        write_yaml_atomic(file, new)
+        return None
+    return new
 
 
 def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[str],
@@ -572,7 +603,7 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
     """The shared driver: lock, check settings, repair the summary, run what is not done."""
     t0 = time.perf_counter()
     with _locked(out):
-        _check_settings(out, kind, settings)
+        pending = _check_settings(out, kind, settings)
         _remove_leftovers(out)
         log = SummaryLog(out / SUMMARY, columns)
         rows = log.open()
@@ -580,15 +611,26 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
                 if (r["status"] == "ok" or (r["status"] == "error" and not retry_errors))
                 and complete(k, r)}
         kept = [r for k, r in rows.items() if k in done or k not in set(keys)]
-        if log.dropped or log.upgraded or len(kept) != len(rows) or not log.path.exists():
-            log.keep(kept)
         run_keys = [k for k in keys if k not in done]
+
+        def settle():
+            """The folder's settings and repaired summary, once the run can start (a run
+            that cannot reach its scheduler leaves the folder as it was)."""
+            if pending is not None:
+                write_yaml_atomic(out / SETTINGS, pending)
+            if log.dropped or log.upgraded or len(kept) != len(rows) or \
+                    not log.path.exists():
+                log.keep(kept)
+
         n_ok = n_err = 0
         bar = Progress(len(run_keys), label, enabled=progress)
         n_workers = 0
         try:
-            if run_keys:
+            if not run_keys:
+                settle()
+            else:
                 with executor(scheduler, workers) as ex:
+                    settle()
                     n_workers = ex.n_workers
                     size = chunk or _auto_chunk(len(run_keys), max(1, n_workers))
                     chunks, chunk_keys = [], []
@@ -673,6 +715,10 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     by cross-validation over its poses. See the module doc."""
     out = Path(out)
     names = dataset_names(datasets)
+    missing = [p for p in names.values() if not p.exists()]
+    if missing:                      # a typo: refused before the folder or Dask is touched
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise ProbcalError(missing[0], f"dataset folder does not exist{more}")
     methods = list(methods) if methods else None
     from probcal.graph import METHODS
     unknown = [m for m in methods or [] if m not in METHODS]

@@ -214,11 +214,13 @@ def _regular_target(path: Path) -> Path:
 
 def write_text_atomic(path: str | Path, text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` (UTF-8 unless told, ``\n`` line ends) next to ``path`` and rename it
-    into place: readers see the old or the new file, never a partial one. A symbolic link
-    is written through (its target replaced); a pipe or device is refused."""
+    into place: readers see the old or the new file, never a partial one. Missing parent
+    folders are created; a symbolic link is written through (its target replaced); a pipe
+    or device is refused."""
     path = _regular_target(Path(path))
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:12]}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "w", encoding=encoding, newline="\n") as f:
             f.write(text)
             f.flush()
@@ -254,11 +256,15 @@ def write_csv_atomic(path: str | Path, df: pd.DataFrame, index: bool = False) ->
     write_text_atomic(Path(path), _csv_text(df, index=index))
 
 
-def check_replaceable(path: str | Path, marker: str = "arm.yaml", foreign: tuple = ()) -> None:
+def check_replaceable(path: str | Path, marker: str = "arm.yaml", foreign: tuple = (),
+                      own: tuple | None = None) -> None:
     """Raise DatasetError unless :func:`atomic_folder` may write ``path`` (its rules)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise DatasetError(path, "exists and is not a folder")
+    parent = next((p for p in path.resolve().parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise DatasetError(path, f"cannot create the folder: {parent} is a file, not a folder")
     if path.is_dir() and any(path.iterdir()) and not (path / marker).is_file():
         raise DatasetError(path, f"folder exists, is not empty and has no {marker}; "
                                  f"refusing to replace it")
@@ -266,6 +272,18 @@ def check_replaceable(path: str | Path, marker: str = "arm.yaml", foreign: tuple
         if (path / name).is_file():
             raise DatasetError(path, f"is {what} (it has {name}); refusing to replace it: "
                                      f"write to another folder")
+    if own is not None and path.is_dir():
+        entries, what = own
+        extra = sorted(str(p.relative_to(path)) for p in path.rglob("*")
+                       if p.is_file() and str(p.relative_to(path).as_posix()) not in entries)
+        if extra:
+            names = ", ".join(extra[:3]) + (f" and {len(extra) - 3} more" if len(extra) > 3
+                                             else "")
+            raise DatasetError(path, f"holds {names}, which probcal does not write in a "
+                                     f"{what}; refusing to replace the folder (it would "
+                                     f"delete {'them' if len(extra) > 1 else 'it'}): move "
+                                     f"{'them' if len(extra) > 1 else 'it'} or write to "
+                                     f"another folder")
 
 
 #: the files of a dataset or result folder (FORMAT.md), which a single-file output must not be
@@ -317,14 +335,39 @@ def check_output_file(path: str | Path, option: str = "--out") -> None:
                                  f"folder {path.parent}; write elsewhere")
 
 
+def check_png_target(path: str | Path, option: str = "--plot", others: dict | None = None
+                     ) -> None:
+    """Raise DatasetError unless a PNG figure may be written at ``path``: a ``.png`` name,
+    :func:`check_output_file`'s rules, and none of ``others`` (option -> path: the
+    command's other outputs, e.g. ``{"--out": "errors.csv"}``)."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise DatasetError(path, f"{option} writes a PNG image: give a file name ending "
+                                 f"in .png")
+    check_output_file(path, option)
+    for other_option, other in (others or {}).items():
+        if other is not None and Path(other).resolve() == path.resolve():
+            raise DatasetError(path, f"{option} and {other_option} are the same file; "
+                                     f"give two names")
+
+
 #: what :func:`write` will not replace, and what :func:`probcal.results.write_result` will not
 NOT_A_DATASET = (("parameters.csv", "a calibration result"),)
 NOT_A_RESULT = tuple((f"{k}.csv", "a dataset") for k in MEASUREMENT_FILES)
+#: the files a dataset folder and a result folder may hold (paths inside the folder): an
+#: existing folder holding anything else (a parent folder of datasets that happens to hold
+#: an arm.yaml, a report saved in a result) is never replaced
+DATASET_OWN = (("arm.yaml", "frames.yaml", "sensors.yaml", "poses.csv", "circles.csv",
+                "wrenches.csv", "truth/arm.yaml", "truth/frames.yaml", "truth/deflection.yaml"),
+               "dataset")
+RESULT_OWN = (("arm.yaml", "frames.yaml", "parameters.csv", "covariance.csv",
+               "prediction_covariance.csv", "residuals.csv", "deflection.yaml", "fit.yaml"),
+              "result")
 
 
 @contextmanager
-def atomic_folder(path: str | Path, marker: str = "arm.yaml",
-                  foreign: tuple = ()) -> Iterator[Path]:
+def atomic_folder(path: str | Path, marker: str = "arm.yaml", foreign: tuple = (),
+                  own: tuple | None = None) -> Iterator[Path]:
     """Build a folder in a temporary sibling and move it to ``path`` when the block ends.
 
     Yields the temporary folder to fill. On success an existing ``path`` is replaced
@@ -332,10 +375,11 @@ def atomic_folder(path: str | Path, marker: str = "arm.yaml",
     and the temporary folder removed. To avoid deleting unrelated data, an existing
     non-empty folder without ``marker`` (default ``arm.yaml``) is never replaced, nor one
     holding a file of ``foreign`` ((file name, what such a folder is) pairs: a dataset is
-    not replaced by a result, nor a result by a dataset).
+    not replaced by a result, nor a result by a dataset), nor one holding a file not among
+    ``own`` ((paths, what the folder is): :data:`DATASET_OWN`, :data:`RESULT_OWN`).
     """
     path = Path(path)
-    check_replaceable(path, marker, foreign)
+    check_replaceable(path, marker, foreign, own)
     token = uuid.uuid4().hex[:12]
     tmp = path.parent / f".{path.name}.tmp-{token}"
     try:
@@ -999,7 +1043,7 @@ def write(dataset: Dataset, path: str | Path) -> None:
         from probcal.model.deflection import to_dict as deflection_dict
         texts["truth/deflection.yaml"] = _dump_yaml(deflection_dict(dataset.truth_deflection,
                                                                     arm, units))
-    with atomic_folder(path, foreign=NOT_A_DATASET) as tmp:
+    with atomic_folder(path, foreign=NOT_A_DATASET, own=DATASET_OWN) as tmp:
         for name, text in texts.items():
             target = tmp / name
             target.parent.mkdir(exist_ok=True)

@@ -114,6 +114,8 @@ def _read_wide_csv(path: Path) -> tuple[pd.DataFrame, list[int]]:
     names are stripped; empty or repeated names, rows with more fields than the header
     (beyond empty trailing ones: a delimiter at the end of each line), and a file that
     reads as one column (another separator) are one-line DatasetErrors."""
+    if path.is_dir():
+        raise DatasetError(path, "is a folder, not a CSV file")
     if not path.is_file():
         raise DatasetError(path, "file not found")
     header = read_header(path)                    # stripped, BOM skipped

@@ -95,6 +95,12 @@ class Step:
     flagged: bool
 
 
+def _plain_text(v) -> str:
+    """A table cell for a message: numbers as printed (40, inf, not np.int64(40)), text
+    quoted."""
+    return repr(v) if isinstance(v, str) else str(v)
+
+
 class _Online:
     """What both estimators share: warm-up, layout, the named parameters and history."""
 
@@ -113,6 +119,7 @@ class _Online:
         self._buffer: list[pd.DataFrame] = []
         self._history: list[pd.DataFrame] = []
         self.steps_: list[Step] = []
+        self.chunks_ = 0                       # chunks taken (empty ones are not counted)
         self.n_poses_ = 0
         self.ready_ = False
 
@@ -125,6 +132,7 @@ class _Online:
         if len(poses) == 0:
             return []
         poses = self.check_chunk(poses)
+        self.chunks_ += 1
         if self.ready_:
             steps = [self._step(poses)]
         else:
@@ -145,7 +153,7 @@ class _Online:
         ProbcalError naming the chunk and what is wrong."""
         from probcal.dataset import QUAT, beyond_limits, limits_text
         arm = self.template.arm
-        where = f"chunk {len(self.steps_) + len(self._buffer) + 1}"
+        where = f"chunk {self.chunks_ + 1}"
         if not isinstance(poses, pd.DataFrame):
             raise ProbcalError(None, f"{where}: a poses table (pandas DataFrame) is needed, "
                                      f"got {type(poses).__name__}")
@@ -162,12 +170,13 @@ class _Online:
         if bad.any():
             i, j = map(int, np.argwhere(bad)[0])
             raise ProbcalError(None, f"{where}: {numeric[j]} of pose "
-                                     f"{poses['pose'].iloc[i]!r} is "
-                                     f"{poses[numeric[j]].iloc[i]!r}, not a finite number")
+                                     f"{_plain_text(poses['pose'].iloc[i])} is "
+                                     f"{_plain_text(poses[numeric[j]].iloc[i])}, not a finite "
+                                     f"number")
         hit = beyond_limits(values[:, :arm.n], arm)
         if hit is not None:
             i, j = hit
-            raise ProbcalError(None, f"{where}: pose {poses['pose'].iloc[i]!r}: "
+            raise ProbcalError(None, f"{where}: pose {_plain_text(poses['pose'].iloc[i])}: "
                                      f"{limits_text(arm, j, values[i, j], arm.units)}")
         out = poses.copy()
         out[numeric] = values

@@ -7,15 +7,21 @@ from pathlib import Path
 
 
 def save_png_atomic(fig, path, dpi: int = 110) -> Path:
-    """Save ``fig`` as PNG to a temporary sibling of ``path``, then move it into place.
-    Closes the figure. Returns ``path``."""
+    """Save ``fig`` as PNG to a temporary sibling of ``path`` (missing parent folders
+    created), then move it into place. Closes the figure. Returns ``path``; an OSError is
+    a one-line DatasetError."""
     import matplotlib.pyplot as plt
+
+    from probcal.errors import DatasetError
 
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(tmp, dpi=dpi)
         os.replace(tmp, path)
+    except OSError as e:
+        raise DatasetError(path, f"cannot write: {e.strerror or e}") from None
     finally:
         plt.close(fig)
         tmp.unlink(missing_ok=True)

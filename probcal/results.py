@@ -28,7 +28,7 @@ import pandas as pd
 
 from probcal import result_files as rf
 from probcal.analysis.ranges import ranges_in_units
-from probcal.dataset import (NOT_A_RESULT, Frames, atomic_folder, read_yaml,
+from probcal.dataset import (NOT_A_RESULT, RESULT_OWN, Frames, atomic_folder, read_yaml,
                              write_csv_atomic, write_yaml_atomic)
 from probcal.errors import DatasetError
 from probcal.model.deflection import from_dict as deflection_from_dict
@@ -88,7 +88,7 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
     """Write the result folder atomically in ``units`` (default: the nominal arm's)."""
     units = units or result.nominal_arm.units
     path = Path(path)
-    with atomic_folder(path, foreign=NOT_A_RESULT) as tmp:
+    with atomic_folder(path, foreign=NOT_A_RESULT, own=RESULT_OWN) as tmp:
         write_yaml_atomic(tmp / "arm.yaml", result.arm.with_units(units).to_dict(units))
         write_yaml_atomic(tmp / "frames.yaml", result_frames(result).to_dict(units))
         write_csv_atomic(tmp / "parameters.csv", parameters_in_units(result, units))

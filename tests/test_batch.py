@@ -13,8 +13,8 @@ import pytest
 
 from probcal.arms import builtin_arm
 from probcal.batch import (CALIBRATE_COLUMNS, SUMMARY, SummaryLog, batch_calibrate,
-                           batch_simulate, dataset_names, is_complete_result, parse_seeds,
-                           read_summary, seed_folder)
+                           batch_simulate, choice_texts, dataset_names, is_complete_result,
+                           parse_seeds, read_summary, seed_folder)
 from probcal.cli import main
 from probcal.dataset import write
 from probcal.errors import ProbcalError
@@ -120,6 +120,14 @@ def test_batch_calibrate_two_ok_one_error_in_process(tmp_path):
     # other settings in the same folder are refused
     with pytest.raises(ProbcalError, match="other settings.*robust"):
         batch_calibrate(data, out, workers=0, progress=False, robust="huber")
+
+
+def test_batch_refuses_datasets_that_do_not_exist_before_running(tmp_path):
+    data = make_datasets(tmp_path, 1, poses=20)
+    with pytest.raises(ProbcalError, match=r"nope: dataset folder does not exist \(and 1 more"):
+        batch_calibrate([*data, tmp_path / "nope", tmp_path / "nada"], tmp_path / "R",
+                        workers=0, progress=False)
+    assert not (tmp_path / "R").exists()
 
 
 def test_batch_refuses_a_folder_that_is_not_a_batch(tmp_path):
@@ -341,6 +349,35 @@ def test_batch_calibrate_makes_each_choice_on_each_dataset_as_calibrate_does(tmp
         assert (out / path.name / "deflection.yaml").is_file()
     settings = (out / "batch.yaml").read_text()
     assert "choices" in settings and "joint_sigma: 0.5mrad" in settings
+
+
+def test_the_same_choices_spelled_otherwise_are_the_same_settings(tmp_path):
+    """batch.yaml records one spelling of each quantity: a rerun with --joint-sigma
+    0.50mrad (or ' 5e-1 mrad') continues a folder made with 0.5mrad; 0.6mrad is refused."""
+    data = make_datasets(tmp_path, 1, poses=20)
+    out = tmp_path / "R"
+    assert choice_texts(prior=" 1.0mm, 0.50 deg", joint_sigma="5e-1mrad") == \
+        {"prior": "1mm,0.5deg", "joint_sigma": "0.5mrad"}
+    batch_calibrate(data, out, workers=0, progress=False, choices={"joint_sigma": "0.5mrad"})
+    again = batch_calibrate(data, out, workers=0, progress=False,
+                            choices={"joint_sigma": "0.50mrad"})
+    assert (again.skipped, again.ran) == (1, 0)
+    with pytest.raises(ProbcalError, match="other settings"):
+        batch_calibrate(data, out, workers=0, progress=False,
+                        choices={"joint_sigma": "0.6mrad"})
+
+
+def test_a_run_that_cannot_reach_its_scheduler_leaves_no_settings(tmp_path):
+    """The folder's batch.yaml and summary are written once the run can start: a wrong
+    --scheduler does not leave settings that refuse the corrected command's."""
+    data = make_datasets(tmp_path, 1, poses=20)
+    out = tmp_path / "R"
+    with pytest.raises(ProbcalError, match="cannot connect to the Dask scheduler"):
+        batch_calibrate(data, out, progress=False, scheduler="no-port",
+                        choices={"joint_sigma": "0.5mrad"})
+    assert not (out / "batch.yaml").exists() and not (out / SUMMARY).exists()
+    rep = batch_calibrate(data, out, workers=0, progress=False)
+    assert rep.ok == 1
 
 
 def test_batch_calibrate_checks_its_choices_before_running(tmp_path):

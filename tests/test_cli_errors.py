@@ -155,6 +155,67 @@ def test_single_file_outputs_do_not_overwrite_a_folders_files(folders, capsys, t
     assert snapshot(R) == before
 
 
+def test_a_folder_holding_other_files_than_its_kinds_is_never_replaced(folders, capsys,
+                                                                        tmp_path):
+    """A parent folder of datasets that also holds an arm.yaml (as the real-robot walkthrough's
+    tiago/ does) is not replaced by a result or a dataset, nor is a result folder where a
+    report was saved; the message names the files, and nothing is deleted."""
+    D = folders / "D"
+    parent = tmp_path / "robot"
+    shutil.copytree(D, parent / "train")
+    shutil.copy(D / "arm.yaml", parent / "arm.yaml")
+    before = snapshot(parent)
+    for argv in (["calibrate", str(parent / "train"), "--out", str(parent)],
+                 ["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "5",
+                  "--out", str(parent)]):
+        assert run(argv) == 2, argv
+        one_line_error(capsys, f"{parent}: holds train/", "refusing to replace the folder")
+    assert snapshot(parent) == before
+    R2 = tmp_path / "R2"
+    assert main(["calibrate", str(D), "--out", str(R2), "--quiet"]) == 0
+    (R2 / "report.html").write_text("<html></html>")
+    assert run(["calibrate", str(D), "--out", str(R2), "--quiet"]) == 2
+    one_line_error(capsys, "holds report.html, which probcal does not write in a result")
+    assert (R2 / "report.html").is_file()
+    (R2 / "report.html").unlink()
+    assert main(["calibrate", str(D), "--out", str(R2), "--quiet"]) == 0   # its own files only
+
+
+def test_from_urdf_does_not_overwrite_a_dataset_or_results_files(folders, capsys):
+    from pathlib import Path
+    urdf = Path(__file__).parents[1] / "datasets" / "tiago" / "tiago.urdf"
+    D, R = folders / "D", folders / "R"
+    before_d, before_r = snapshot(D), snapshot(R)
+    base = ["model", "from-urdf", str(urdf), "--base", "base_footprint", "--tip",
+            "wrist_ft_tool_link"]
+    assert run(base + ["--out", str(R / "arm.yaml")]) == 2
+    one_line_error(capsys, "--out would overwrite the arm.yaml of the probcal result folder")
+    assert run(base + ["--out", str(folders / "new.yaml"), "--frames-out",
+                       str(D / "frames.yaml")]) == 2
+    one_line_error(capsys, "--frames-out would overwrite the frames.yaml of the probcal "
+                           "dataset folder")
+    assert snapshot(D) == before_d and snapshot(R) == before_r
+
+
+def test_plots_are_checked_before_the_work(folders, capsys, tmp_path):
+    D, R = folders / "D", folders / "R"
+    (tmp_path / "afile").write_text("x")
+    mc = ["batch", "simulate", "--arm", "sarcos5", "--methods", "open-loop", "--seeds", "0:2",
+          "--poses", "20", "--workers", "0", "--quiet", "--out", str(tmp_path / "MC")]
+    for argv, phrases in (
+            (mc + ["--plot", str(tmp_path / "MC" / "summary.csv")], ["ending in .png"]),
+            (mc + ["--plot", str(tmp_path / "afile" / "x.png")], ["is a file, not a folder"]),
+            (["evaluate", str(R), str(D), "--out", str(tmp_path / "e.png"), "--plot",
+              str(tmp_path / "e.png")], ["--plot and --out are the same file"]),
+            (["evaluate", str(R), str(D), "--plot", str(tmp_path / "e.txt")],
+             ["ending in .png"])):
+        assert run(argv) == 2, argv
+        one_line_error(capsys, *phrases)
+    assert not (tmp_path / "MC").exists()                 # no seed ran
+    assert run(mc + ["--plot", str(tmp_path / "new" / "mc.png")]) == 0
+    assert (tmp_path / "new" / "mc.png").stat().st_size > 0   # its folder made
+
+
 @pytest.mark.parametrize("argv, phrases", [
     (["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--jmm-repeats", "3"],
      ["--jmm-repeats: JMM options, but --methods has no jmm"]),

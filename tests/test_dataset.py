@@ -535,9 +535,19 @@ def test_write_rejects_incomplete_tables(tmp_path):
 
 # --- atomic writing -----------------------------------------------------------------
 def test_write_replaces_an_existing_dataset(tmp_path, folder):
-    (folder / "stale.csv").write_text("old\n")
-    write(random_dataset(SI), folder)
-    assert not (folder / "stale.csv").exists()
+    """A dataset replaces a dataset whole (a measurement file the new one lacks goes), but
+    never a folder that holds files a dataset does not have: those are named, not deleted."""
+    (folder / "notes.txt").write_text("old\n")
+    before = snapshot(folder)
+    with pytest.raises(DatasetError, match="holds notes.txt, which probcal does not write in "
+                                           "a dataset"):
+        write(random_dataset(SI), folder)
+    assert snapshot(folder) == before
+    (folder / "notes.txt").unlink()
+    new = random_dataset(SI)
+    new.wrenches = None
+    write(new, folder)
+    assert not (folder / "wrenches.csv").exists()
     assert load(folder).arm.name == "rt"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]     # no temporary leftovers
 

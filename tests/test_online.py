@@ -162,7 +162,8 @@ def test_a_bad_chunk_is_refused_and_the_estimator_goes_on(stream, method):
         if k in (1, 5):                                 # once warming up, once after
             nan = c.copy()
             nan.iloc[2, nan.columns.get_loc("x")] = np.nan
-            with pytest.raises(ProbcalError, match=r"chunk \d+: x of pose .* not a finite"):
+            with pytest.raises(ProbcalError,            # the same count for both methods
+                               match=rf"^chunk {k + 1}: x of pose \d+ is nan, not a finite"):
                 online.update(nan)
             with pytest.raises(ProbcalError, match="missing columns j3"):
                 online.update(c.drop(columns=["j3"]))

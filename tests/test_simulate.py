@@ -487,7 +487,7 @@ def test_bad_options():
         simulate(arm, poses_count=3)
     with pytest.raises(ProbcalError, match="unknown profile"):
         simulate(arm, profile="perfect")
-    with pytest.raises(ProbcalError, match="unknown methods"):
+    with pytest.raises(ProbcalError, match="unknown method 'cmm' \\(use any"):
         simulate(arm, methods="open-loop,cmm")
     with pytest.raises(ProbcalError, match="cpa_points"):
         simulate(arm, cpa_points=2)
@@ -501,7 +501,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert err.startswith("probcal: error:") and "\n" not in err
     assert main(["simulate", "--arm", "sarcos5", "--methods", "cpa,xyz",
                  "--out", str(tmp_path / "x")]) == 2
-    assert "unknown methods" in capsys.readouterr().err
+    assert "unknown method 'xyz' (use any of" in capsys.readouterr().err
 
 
 def test_cli_options(tmp_path):

@@ -146,8 +146,11 @@ def run_calibrate(args) -> int:
 def run_simulate(args) -> int:
     from probcal.arms import resolve_arm
     from probcal.batch import batch_simulate, parse_seeds, read_summary
+    from probcal.dataset import check_png_target
     arm = resolve_arm(args.arm)
     seeds = parse_seeds(args.seeds)
+    if args.plot:                   # before the seeds run; a .png is none of the batch's files
+        check_png_target(args.plot)
     sim = {k: v for k, v in (("poses", args.poses), ("markers", args.markers),
                              ("cpa_points", args.cpa_points)) if v is not None}
     if args.orientation:

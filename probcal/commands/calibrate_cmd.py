@@ -91,11 +91,11 @@ def _folds(args) -> int:
 def run(args) -> int:
     from probcal import choices as ch              # the library, on use (fast --help)
     from probcal import selection
-    from probcal.dataset import NOT_A_RESULT, check_replaceable, load
+    from probcal.dataset import NOT_A_RESULT, RESULT_OWN, check_replaceable, load
     from probcal.results import write_result
     from probcal.summary import summary_text
 
-    check_replaceable(args.out, foreign=NOT_A_RESULT)         # before the work, not after
+    check_replaceable(args.out, foreign=NOT_A_RESULT, own=RESULT_OWN)   # before the work
     if args.robust_k is not None and args.robust is None:
         raise ProbcalError(None, "--robust-k needs --robust huber|cauchy")
     folds = _folds(args)

@@ -45,14 +45,14 @@ def _check_order(result, dataset) -> None:
 
 
 def run(args) -> int:
-    from probcal.dataset import check_output_file, load, write_csv_atomic
+    from probcal.dataset import check_output_file, check_png_target, load, write_csv_atomic
     from probcal.errors import ProbcalError
     from probcal.evaluation import evaluate
 
     if args.out:
         check_output_file(args.out)
     if args.plot:
-        check_output_file(args.plot, "--plot")
+        check_png_target(args.plot, "--plot", {"--out": args.out})
         if args.uncertainty == "none":
             raise ProbcalError(None, "--plot draws the predicted uncertainty: not with "
                                      "--uncertainty none")

@@ -61,7 +61,7 @@ def run(args) -> int:
                                  "--markers names its own")
     if not args.tracker.strip():
         raise ProbcalError(None, "--tracker must name the tracker, got an empty name")
-    ds.check_replaceable(args.out, foreign=ds.NOT_A_DATASET)
+    ds.check_replaceable(args.out, foreign=ds.NOT_A_DATASET, own=ds.DATASET_OWN)
 
     def sigma(option, text, kind, unit):
         try:

@@ -109,8 +109,9 @@ def _tidy_pose(pose: dict, units: Units, tol: float = 1e-10) -> dict:
 def check_out(path, option: str, taken: dict) -> Path:
     """``path`` given to ``option`` as a file to write, refused (ProbcalError) before any
     work when it resolves to one of ``taken`` (description -> path: the inputs and the
-    other outputs), is a directory or lies under an existing file."""
-    from probcal.dataset import check_file_target
+    other outputs), is a directory, lies under an existing file or is one of the files of
+    a dataset or result folder (a from-urdf --out into a dataset)."""
+    from probcal.dataset import FOLDER_FILES, check_file_target
 
     path = Path(path)
     resolved = path.resolve()
@@ -118,6 +119,12 @@ def check_out(path, option: str, taken: dict) -> Path:
         if other is not None and resolved == Path(other).resolve():
             raise ProbcalError(path, f"{option} is {what}; write it to another file")
     check_file_target(path, option)
+    kind = next((what for name, what in (("parameters.csv", "result"), ("poses.csv", "dataset"),
+                                         ("circles.csv", "dataset"), ("wrenches.csv", "dataset"))
+                 if (path.parent / name).is_file()), None)
+    if kind is not None and path.name in FOLDER_FILES:
+        raise ProbcalError(path, f"{option} would overwrite the {path.name} of the probcal "
+                                 f"{kind} folder {path.parent}; write it elsewhere")
     return path
 
 

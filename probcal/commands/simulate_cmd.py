@@ -102,7 +102,7 @@ def _tool_deflection(text: str) -> tuple:
 
 def run(args) -> int:
     from probcal.arms import resolve_arm
-    from probcal.dataset import NOT_A_DATASET, check_replaceable, write
+    from probcal.dataset import DATASET_OWN, NOT_A_DATASET, check_replaceable, write
     from probcal.simulate import simulate, simulate_holdout
 
     arm = resolve_arm(args.arm)
@@ -139,6 +139,7 @@ def run(args) -> int:
     planned = plan(args, arm)
     if planned is not None:
         kwargs["configurations"] = planned
+    check_replaceable(args.out, foreign=NOT_A_DATASET, own=DATASET_OWN)   # before the work
     held = None
     if args.holdout is None:
         ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)
@@ -148,7 +149,7 @@ def run(args) -> int:
         held_out = Path(args.holdout_out or f"{str(args.out).rstrip('/')}-holdout")
         if held_out.resolve() == Path(args.out).resolve():
             raise ProbcalError(None, f"--holdout-out {held_out} is the --out folder")
-        check_replaceable(held_out, foreign=NOT_A_DATASET)   # before anything is written
+        check_replaceable(held_out, foreign=NOT_A_DATASET, own=DATASET_OWN)   # before anything is written
     write(ds, args.out)
     parts = []
     if ds.poses is not None:

@@ -30,6 +30,7 @@ import pandas as pd
 from scipy import stats
 
 from probcal.errors import DatasetError
+from probcal.model.arm import joints_differ
 from probcal.results import load_result
 from probcal.units import Units
 
@@ -146,10 +147,9 @@ def _correlation(cov: pd.DataFrame) -> pd.DataFrame:
 def _check_dataset(dataset, res: dict, params: pd.DataFrame, methods: list) -> None:
     arm = res["arm"]
     file = dataset.path / "arm.yaml"
-    want = [(j.name, j.type) for j in arm.joints]
-    got = [(j.name, j.type) for j in dataset.arm.joints]
-    if want != got:
-        raise DatasetError(file, f"joints {got} do not match the result's {want}: not the "
+    differ = joints_differ(arm, dataset.arm)
+    if differ:
+        raise DatasetError(file, f"does not match the result's arm ({differ}): not the "
                                  f"dataset that was calibrated")
     units = arm.units
     nominal = dataset.arm.params / np.array([units.scale(k) for k in dataset.arm.param_kinds])

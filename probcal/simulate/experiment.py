@@ -118,7 +118,7 @@ def parse_methods(methods) -> list[str]:
     given = ["open-loop" if m == "openloop" else m for m in given]
     bad = sorted(set(given) - set(METHODS))
     if bad or not given:
-        raise ProbcalError(None, f"unknown methods {bad} (use any of: {', '.join(METHODS)})"
+        raise ProbcalError(None, f"unknown method{'s' if len(bad) > 1 else ''} {', '.join(map(repr, bad))} (use any of: {', '.join(METHODS)})"
                            if bad else f"no method given (use any of: {', '.join(METHODS)})")
     return [m for m in METHODS if m in given]
 
