@@ -84,17 +84,11 @@ def _looks_like_path(s: str) -> bool:
 
 
 def read_arm_file(path) -> Arm:
-    """Read an ``arm.yaml`` (or a folder holding one) with yaml.safe_load + Arm.from_dict."""
+    """Read an ``arm.yaml`` (or a folder holding one) as datasets do
+    (:func:`probcal.dataset.load_arm`)."""
+    from probcal.dataset import load_arm
     path = Path(path)
-    if path.is_dir():
-        path = path / "arm.yaml"
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ProbcalError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ProbcalError(path, f"cannot read: {e}") from None
-    return _parse(text, path)
+    return load_arm(path / "arm.yaml" if path.is_dir() else path)
 
 
 def resolve_arm(name_or_path) -> Arm:

@@ -74,7 +74,7 @@ import pandas as pd
 import yaml
 
 from probcal.errors import DatasetError
-from probcal.model.arm import Arm, ModelError, joint_scales, joints_differ
+from probcal.model.arm import Arm, joint_scales, joints_differ
 from probcal.spatial import matrix_to_rpy, pose_to_transform
 from probcal.units import Units, UnitError
 
@@ -931,8 +931,11 @@ def _file_table(df: pd.DataFrame, kind: str, arm: Arm, file) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------------------------------
-def _load_arm(file: Path, units: Units | None = None) -> Arm:
-    """arm.yaml -> Arm; with ``units`` (truth/arm.yaml) the file must agree or omit them."""
+def load_arm(file: str | Path, units: Units | None = None) -> Arm:
+    """arm.yaml -> Arm (DatasetErrors naming the file); with ``units`` (truth/arm.yaml) the
+    file must agree or omit them. The one reader of arm.yaml files: datasets, results and
+    ``--arm PATH``."""
+    file = Path(file)
     data = read_yaml(file)
     if not isinstance(data, dict):
         raise DatasetError(file, "must be a mapping with name, units and joints")
@@ -949,7 +952,7 @@ def _load_arm(file: Path, units: Units | None = None) -> Arm:
                                          f"{units.to_dict()}")
     try:
         return Arm.from_dict(data)
-    except (ModelError, UnitError) as e:
+    except ValueError as e:                       # ModelError, UnitError
         raise DatasetError(file, str(e)) from None
 
 
@@ -964,7 +967,7 @@ def load(path: str | Path) -> Dataset:
     arm_file = root / "arm.yaml"
     if not arm_file.exists():
         raise DatasetError(arm_file, "missing: every dataset needs arm.yaml (the nominal model)")
-    arm = _load_arm(arm_file)
+    arm = load_arm(arm_file)
     units = arm.units
 
     frames_file = root / "frames.yaml"
@@ -998,7 +1001,7 @@ def load(path: str | Path) -> Dataset:
     truth_arm = truth_frames = None
     if (root / "truth" / "arm.yaml").exists():
         truth_file = root / "truth" / "arm.yaml"
-        truth_arm = _load_arm(truth_file, units)
+        truth_arm = load_arm(truth_file, units)
         differ = joints_differ(arm, truth_arm)
         if differ:
             raise DatasetError(truth_file, f"does not match arm.yaml: {differ}")

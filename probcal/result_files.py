@@ -35,16 +35,6 @@ def check_frames(frames: Frames, parameters: pd.DataFrame, file: Path) -> None:
                                      f"({name})")
 
 
-def read_arm(file: Path) -> Arm:
-    data = read_yaml(file)
-    if not isinstance(data, dict):
-        raise DatasetError(file, "must be a mapping with name, units and joints")
-    try:
-        return Arm.from_dict(data)
-    except ValueError as e:
-        raise DatasetError(file, str(e)) from None
-
-
 # --- CSV files --------------------------------------------------------------------------
 def _read_csv(file: Path, index_col=None) -> pd.DataFrame:
     """Every cell as text (stripped); one-line errors for an unreadable, empty, malformed

@@ -28,8 +28,8 @@ import pandas as pd
 
 from probcal import result_files as rf
 from probcal.analysis.ranges import ranges_in_units
-from probcal.dataset import (NOT_A_RESULT, RESULT_OWN, Frames, atomic_folder, read_yaml,
-                             write_csv_atomic, write_yaml_atomic)
+from probcal.dataset import (NOT_A_RESULT, RESULT_OWN, Frames, atomic_folder, load_arm,
+                             read_yaml, write_csv_atomic, write_yaml_atomic)
 from probcal.errors import DatasetError
 from probcal.model.deflection import from_dict as deflection_from_dict
 from probcal.model.deflection import to_dict as deflection_dict
@@ -125,7 +125,7 @@ def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
     for f in ("arm.yaml", "parameters.csv"):
         if not (path / f).is_file():
             raise DatasetError(path / f, "missing: not a probcal result folder")
-    arm = rf.read_arm(path / "arm.yaml")
+    arm = load_arm(path / "arm.yaml")
     out = {"arm": arm, "path": path}
     deflection = None
     if (path / DEFLECTION).is_file():

@@ -215,7 +215,7 @@ def test_resolve_prefers_a_path_that_looks_like_one(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("text, expected", [
-    ("name: x\njoints: [\n", "not valid YAML"),
+    ("name: x\njoints: [\n", "YAML syntax error"),
     ("name: x\nunits: {length: m, angle: deg}\njoints:\n  - {name: j1, bogus: 1}\n",
      "unknown keys ['bogus']"),
     ("name: x\nunits: {length: inch}\njoints:\n  - {name: j1}\n", "unknown length unit"),
@@ -230,7 +230,7 @@ def test_resolve_bad_file_names_the_file(tmp_path, text, expected):
 
 
 def test_resolve_missing(tmp_path):
-    with pytest.raises(ProbcalError, match="no such file"):
+    with pytest.raises(ProbcalError, match="nothere.yaml: file not found"):
         arms.resolve_arm(tmp_path / "nothere.yaml")
     with pytest.raises(ProbcalError, match="not a built-in arm"):
         arms.resolve_arm("nothere")
