@@ -276,10 +276,7 @@ def choice_texts(**given) -> dict:
     choices = read_choices(out, SI)
     choices.check()
     if "folds" in out:
-        if not choices.selecting:
-            raise ProbcalError(None, "--folds has no effect here: it is the cross-validation "
-                                     "of --model auto|prior, --joint-sigma auto, --deflection "
-                                     "auto or --predictive-cv")
+        choices.check_folds(out["folds"])
         if out["folds"] < 2:
             raise ProbcalError(None, f"--folds must be at least 2, got {out['folds']}")
         if out["folds"] == 5:

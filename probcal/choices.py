@@ -76,6 +76,14 @@ class Choices:
         return self.model in ("auto", "prior") or self.joint_sigma == "auto" or \
             self.deflection == "auto" or self.predictive_cv
 
+    def check_folds(self, given: int | None, validation: bool = False) -> None:
+        """A ProbcalError when ``--folds`` was ``given`` but nothing is cross-validated: no
+        choice made without ``validation`` data, and no --predictive-cv."""
+        if given is not None and not (self.predictive_cv or (self.selecting and not validation)):
+            raise ProbcalError(None, "--folds has no effect here: it is the cross-validation "
+                                     "of --model auto|prior, --joint-sigma auto or --deflection "
+                                     "auto without --validation, or of --predictive-cv")
+
 
 @dataclass
 class Outcome:

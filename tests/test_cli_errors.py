@@ -232,6 +232,13 @@ def test_options_without_effect_are_refused(tmp_path, capsys, argv, phrases):
     assert not (tmp_path / "x").exists()
 
 
+def test_no_wrench_span_without_a_five_joint_jmm_is_refused(folders, capsys, tmp_path):
+    D = folders / "D"                                     # sarcos5, open loop only
+    assert run(["calibrate", str(D), "--out", str(tmp_path / "R"), "--no-wrench-span"]) == 2
+    one_line_error(capsys, "--no-wrench-span has no effect here", "open-loop, 5 joints")
+    assert not (tmp_path / "R").exists()
+
+
 def test_prior_with_a_rung_that_ignores_it(folders, capsys):
     assert run(["calibrate", str(folders / "D"), "--out", str(folders / "Rp"), "--model",
                 "offsets", "--prior", "1,0.5"]) == 2

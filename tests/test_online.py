@@ -82,6 +82,21 @@ def test_orientations_and_two_markers():
         z, ratio, _ = _compare(run_online(ds, method, chunk=10), batch)
         assert z < tol, (method, z)
         assert np.all(np.abs(ratio - 1) < 0.01), (method, ratio)
+    # ISAM2 folding old chunks into a linear prior (window 2) with Pose3 markers: along the
+    # stream within 1e-3 batch std of the unfolded estimates, and the same at the end
+    from probcal.online import ISAM2Calibrator
+    folded, full = ISAM2Calibrator(ds, window=2), ISAM2Calibrator(ds, window=None)
+    for c in chunks(ds.poses, 10):
+        folded.update(c)
+        full.update(c)
+    std = batch.parameters.set_index("name")["std"]
+    names = list(batch.covariance.index)
+    a = folded.history.set_index(["n_poses", "name"])["estimate"]
+    b = full.history.set_index(["n_poses", "name"])["estimate"]
+    assert ((a - b).unstack()[names] / std[names]).abs().to_numpy().max() < 1e-3  # 1e-4
+    assert folded.isam_.getFactorsUnsafe().nrFactors() < full.isam_.getFactorsUnsafe().nrFactors()
+    z, ratio, _ = _compare(folded.finish(), batch)
+    assert z < 0.01 and np.all(np.abs(ratio - 1) < 0.01), (z, ratio)
 
 
 def test_expmap_derivative_is_the_right_jacobian():

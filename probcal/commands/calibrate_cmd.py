@@ -75,19 +75,6 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def _folds(args) -> int:
-    """The number of folds, refusing ``--folds`` where nothing is cross-validated."""
-    if args.folds is None:
-        return 5
-    selecting = args.model in ("auto", "prior") or args.joint_sigma == "auto" or \
-        (args.deflection or "").strip() == "auto"
-    if not args.predictive_cv and (args.validation is not None or not selecting):
-        raise ProbcalError(None, "--folds has no effect here: it is the cross-validation of "
-                                 "--model auto|prior, --joint-sigma auto or --deflection auto "
-                                 "without --validation, or of --predictive-cv")
-    return args.folds
-
-
 def run(args) -> int:
     from probcal import choices as ch              # the library, on use (fast --help)
     from probcal import selection
@@ -98,7 +85,6 @@ def run(args) -> int:
     check_replaceable(args.out, foreign=NOT_A_RESULT, own=RESULT_OWN)   # before the work
     if args.robust_k is not None and args.robust is None:
         raise ProbcalError(None, "--robust-k needs --robust huber|cauchy")
-    folds = _folds(args)
     dataset = load(args.dataset)
     methods = None
     if args.methods is not None:
@@ -106,6 +92,12 @@ def run(args) -> int:
         if not methods:
             raise ProbcalError(None, "--methods names no method (use any of open-loop, cpa, "
                                      "jmm, comma-separated)")
+    if args.no_wrench_span:
+        used = methods if methods is not None else dataset.methods
+        if "jmm" not in used or dataset.arm.n >= 6:
+            raise ProbcalError(None, "--no-wrench-span has no effect here: it drops the seed's "
+                                     "model of a JMM with fewer than 6 joints (these data: "
+                                     f"{', '.join(used)}, {dataset.arm.n} joints)")
     units = dataset.arm.units
     choices = ch.Choices(
         model=args.model,
@@ -114,8 +106,9 @@ def run(args) -> int:
         ch.parse_joint_sigma(args.joint_sigma, units),
         deflection=None if args.deflection is None else ch.parse_deflection(args.deflection),
         gravity=None if args.gravity is None else ch.parse_gravity(args.gravity),
-        folds=folds, predictive_cv=args.predictive_cv)
+        folds=5 if args.folds is None else args.folds, predictive_cv=args.predictive_cv)
     choices.check()                                  # before loading the validation data
+    choices.check_folds(args.folds, validation=args.validation is not None)
     validation = load(args.validation) if args.validation else None
     outcome = ch.calibrate_with(dataset, choices, methods, validation=validation,
                                 robust=args.robust, robust_k=args.robust_k,
