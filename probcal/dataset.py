@@ -797,7 +797,8 @@ SPREAD_FACTOR = 10.0
 SPREAD_SHARE = 0.01
 
 
-def _check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file) -> None:
+def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file,
+                         stated: str | None = None) -> None:
     """Each marker's positions (SI) lie within the arm's reach of the base: the largest
     distance from their centre is at most ``2 (sum_j hypot(a_j, |d_j| + travel_j) + |m|)``
     (travel: a prismatic joint's largest reading; m: the nominal marker offset). Beyond
@@ -810,6 +811,7 @@ def _check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file)
 
     far, near = reach(True), reach(False)
     s, unit = arm.units.length_scale, arm.units.length
+    stated = stated or f"arm.yaml's ({unit})"
     for (tracker, marker), rows in table.groupby(["tracker", "marker"], sort=False):
         P = rows[["x", "y", "z"]].to_numpy(dtype=float)
         spread = float(np.linalg.norm(P - P.mean(axis=0), axis=1).max())
@@ -819,13 +821,13 @@ def _check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file)
             raise DatasetError(file, f"marker {marker!r} positions lie up to {spread / s:.4g} "
                                      f"{unit} from their centre, but the arm and marker reach "
                                      f"at most {bound / s:.4g} {unit}: positions in another "
-                                     f"length unit than arm.yaml's ({unit})?")
+                                     f"length unit than {stated}?")
         bound = 2.0 * (near + offset)
         if file.name == "poses.csv" and len(rows) > 2 and spread < SPREAD_SHARE * bound:
             raise DatasetError(file, f"marker {marker!r} positions lie at most {spread / s:.4g} "
                                      f"{unit} from their centre over all poses, though the arm "
                                      f"and marker reach {bound / s:.4g} {unit}: positions in "
-                                     f"another length unit than arm.yaml's ({unit})?")
+                                     f"another length unit than {stated}?")
 
 
 def read_csv_checked(file: Path, **kwargs) -> pd.DataFrame:
@@ -994,7 +996,7 @@ def load(path: str | Path) -> Dataset:
                 frames.markers.setdefault(str(name), np.eye(4))
     for k in ("poses", "circles"):
         if k in tables:
-            _check_position_scale(tables[k], arm, frames, root / f"{k}.csv")
+            check_position_scale(tables[k], arm, frames, root / f"{k}.csv")
     if "wrenches" in tables and frames.ft_sensor is None:
         frames.ft_sensor = np.eye(4)
 

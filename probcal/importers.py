@@ -8,7 +8,9 @@ are several rows with the same ``pose``).
 
 Units: the CSV's lengths (marker coordinates, prismatic joints) are in ``length_unit``
 and its revolute joint readings in ``angle_unit``; everything returned here is SI and
-the dataset is written in the arm's units by :func:`probcal.dataset.write`.
+the dataset is written in the arm's units by :func:`probcal.dataset.write`. Marker
+positions far beyond the arm's reach in ``length_unit`` (mm read as m) are refused
+(:func:`probcal.dataset.check_position_scale`).
 """
 from __future__ import annotations
 
@@ -302,6 +304,9 @@ def import_wide(csv_path, arm: Arm, out=None, *, sensors=None, frames=None,
     from probcal import dataset as ds
 
     poses = read_wide(csv_path, arm, **read_kwargs)
+    nominal = frames if frames is not None else ds.Frames()
+    ds.check_position_scale(poses, arm, nominal, Path(csv_path),
+                            f"--length-unit's ({read_kwargs.get('length_unit', 'm')})")
     data = ds.Dataset(arm=arm, frames=frames if frames is not None else ds.Frames(),
                       sensors=sensors if sensors is not None else ds.default_sensors(),
                       poses=poses, circles=None, wrenches=None)

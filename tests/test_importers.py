@@ -216,6 +216,30 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "missing columns 'arm_one'" in err and "\n" not in err
 
 
+def test_a_csv_in_mm_imported_as_metres_is_refused(tmp_path, capsys):
+    """The TIAGo CSV's marker columns written in mm but imported without --length-unit mm
+    (its lengths read as metres, 1000x too far for the arm): one line naming the CSV and
+    the option, nothing written; with --length-unit mm it imports."""
+    import pandas as pd
+    arm_yaml = tmp_path / "arm.yaml"
+    assert main(["model", "from-urdf", str(TIAGO / "tiago.urdf"), "--base", "base_footprint",
+                 "--tip", "wrist_ft_tool_link", "--out", str(arm_yaml)]) == 0
+    d = pd.read_csv(TRAIN)
+    xyz = [c for c in d.columns if c[:1] in "xyz" and c[1:].isdigit()]
+    d[xyz] *= 1000.0
+    csv = tmp_path / "mm.csv"
+    d.to_csv(csv, index=False)
+    capsys.readouterr()
+    assert main(["import", "wide", str(csv), "--arm", str(arm_yaml), "--out",
+                 str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{csv}: marker 'p1' positions lie up to" in err
+    assert "another length unit than --length-unit's (m)?" in err
+    assert not (tmp_path / "d").exists()
+    assert main(["import", "wide", str(csv), "--arm", str(arm_yaml), "--out",
+                 str(tmp_path / "d"), "--length-unit", "mm"]) == 0
+
+
 def test_readings_beyond_the_arms_limits_name_the_line(tmp_path):
     """A reading far beyond arm.yaml's limits is a wrong unit or a bad cell: refused with
     its CSV line; within 10 % of the range beyond a limit it is over-travel, accepted."""
