@@ -1,4 +1,6 @@
-"""Random arms shared by the closed-form tests (CPA, JMM)."""
+"""Random arms shared by the closed-form tests (CPA, JMM, lines to DH)."""
+import numpy as np
+
 from probcal.model.arm import Arm, Joint
 
 
@@ -14,3 +16,16 @@ def random_arm(n, rng, hayati=None, prismatic=None) -> Arm:
                                 a=rng.uniform(-0.3, 0.3), d=rng.uniform(-0.3, 0.3),
                                 alpha=rng.uniform(-2, 2), theta_offset=rng.uniform(-1, 1)))
     return Arm("random", tuple(joints))
+
+
+def prism5() -> Arm:
+    """An R-P-R-P-R-R arm with nearly normal axes 1 and 2 (an outside audit's case)."""
+    P = dict(type="prismatic")
+    deg = np.radians
+    return Arm("prism5", (
+        Joint("j1", a=0.050, d=0.400, alpha=deg(90.0)),
+        Joint("j2", a=0.030, d=0.100, alpha=deg(-90.0), theta_offset=deg(90.0), **P),
+        Joint("j3", a=0.250, d=0.020, alpha=deg(60.0), theta_offset=deg(10.0)),
+        Joint("j4", a=0.0, d=0.050, alpha=deg(90.0), **P),
+        Joint("j5", a=0.080, d=0.060, alpha=deg(-45.0)),
+        Joint("j6", a=0.010, d=0.100, alpha=0.0)))

@@ -11,16 +11,12 @@ from probcal.dataset import Dataset, Frames, default_sensors
 from probcal.errors import CalibrationError
 from probcal.model import kinematics as kin
 from probcal.spatial import pose_to_transform
-from random_arms import random_arm
+from random_arms import prism5, random_arm
 
 ARMS = {  # name: (n, Hayati joint index or None, prismatic joint index or None)
     "5dof": (5, None, None), "6dof": (6, None, None), "7dof": (7, None, None),
     "hayati": (6, 2, None), "prismatic": (6, None, 2)}
 
-# Parameters that lines.undetermined_by_lines does not list but that follow the template
-# (lines.py as of this writing): behind a prismatic joint j whose axis position comes
-# from link j-1's template d and a, link j's d and a and link j+1's d move with it.
-LINES_GAUGE = {"prismatic": {"j3.d", "j3.a", "j4.d"}}
 
 
 def make_sweeps(arm, q_home, base2tracker, markers, n_points=9, arc=2.0, travel=0.2,
@@ -313,7 +309,10 @@ def test_cpa_calibrate_noise_free(name):
         if not j.is_prismatic:
             assert dist_to_line(line.point, dirs[i], pts[i]) < 1e-9
     # the parameters that lines determine
-    undetermined = set(lines.undetermined_by_lines(arm)) | LINES_GAUGE.get(name, set())
+    # every parameter the lines fix (behind the prismatic joint 3 of "prismatic", link 3's
+    # d and a and link 4's d followed the template but were not listed undetermined)
+    undetermined = set(lines.undetermined_by_lines(arm))
+    assert set(res.conversion.undetermined) == undetermined
     for k, pname in enumerate(arm.param_names):
         if pname not in undetermined:
             assert abs(res.arm.params[k] - arm.params[k]) < 1e-9, pname
@@ -330,6 +329,32 @@ def test_cpa_calibrate_noise_free(name):
     assert np.allclose(exact.base2tracker, base2tracker, atol=1e-9, rtol=0)
     for marker, p in markers.items():
         assert np.allclose(exact.marker_points[marker], p, atol=1e-9, rtol=0)
+
+
+def test_cpa_prismatic_arm_noise_free_from_the_nominal():
+    """R-P-R-P-R-R with nearly normal axes 1 and 2 (an outside audit's case): from
+    noiseless circles and the nominal, every parameter the conversion does not list
+    undetermined is the true one, and none is far from it (j2.a came out 92 mm off,
+    not listed, from a 0.3 mm error of the nominal's j2.d)."""
+    lines = check_lines_to_arm_available()
+    nominal = prism5()
+    rng = np.random.default_rng(22)
+    kinds = np.array(nominal.param_kinds)
+    arm = nominal.with_params(nominal.params + rng.normal(size=nominal.n_params)
+                              * np.where(kinds == "angle", 0.003, 0.0005))
+    q0 = rng.uniform(-0.5, 0.5, 6)
+    base2tracker = pose_to_transform(rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3))
+    df = make_sweeps(arm, q0, base2tracker, {"a": np.array([0.05, -0.08, 0.12])})
+    res = cpa_calibrate(dataset_for(nominal, df))
+    und = set(res.conversion.undetermined)
+    assert {"j2.d", "j2.a", "j4.d", "j4.a", "j5.d"} <= und
+    assert und == set(lines.undetermined_by_lines(arm))
+    err = np.abs(res.arm.params - arm.params)
+    for k, pname in enumerate(arm.param_names):
+        if pname not in und:
+            assert err[k] < 1e-9, pname
+    lengths = kinds == "length"
+    assert err[lengths].max() < 2 * np.abs(nominal.params - arm.params)[lengths].max()
 
 
 def test_cpa_calibrate_with_noise_is_sensible():

@@ -15,10 +15,6 @@ from random_arms import random_arm
 ARMS = {  # name: (n, Hayati joint index or None, prismatic joint index or None)
     "5dof": (5, None, None), "6dof": (6, None, None), "7dof": (7, None, None),
     "hayati": (6, 2, None), "prismatic": (6, None, 2)}
-# Parameters that lines.undetermined_by_lines does not list but that follow the template
-# (lines.py as of this writing): behind a prismatic joint j whose axis position comes
-# from link j-1's template d and a, link j's d and a and link j+1's d move with it.
-LINES_GAUGE = {"prismatic": {"j3.d", "j3.a", "j4.d"}}
 SCALE = np.array([20.0, 20.0, 20.0, 2.0, 2.0, 2.0])   # typical applied wrench, N and N m
 
 
@@ -254,7 +250,10 @@ def test_jmm_calibrate_noise_free(name):
     res = jmm_calibrate(dataset_for(nominal, df))
     assert np.allclose(res.q, q, atol=1e-12)
     assert np.allclose(res.J, J, atol=1e-9, rtol=0)
-    undetermined = set(lines.undetermined_by_lines(arm)) | LINES_GAUGE.get(name, set())
+    # every parameter the lines fix (behind the prismatic joint 3 of "prismatic", link 3's
+    # d and a and link 4's d followed the template but were not listed undetermined)
+    undetermined = set(lines.undetermined_by_lines(arm))
+    assert set(res.conversion.undetermined) == undetermined
     for k, pname in enumerate(arm.param_names):
         if pname not in undetermined:
             assert abs(res.arm.params[k] - arm.params[k]) < 1e-9, pname

@@ -7,6 +7,7 @@ from probcal.model.arm import Arm, Joint
 from probcal.model.lines import (DEFAULT_PARALLEL_TOL, Line, arm_to_lines, axis_errors,
                                  common_normal, lines_to_arm, undetermined_by_lines)
 from probcal.spatial import invert_transform, pose_to_transform
+from random_arms import prism5
 
 
 # --- helpers -----------------------------------------------------------------------------
@@ -179,8 +180,9 @@ def test_round_trip_random_arms(seed):
 @pytest.mark.parametrize("seed", range(3))
 def test_determined_parameters_come_from_the_lines(seed):
     """A template wrong in the determined parameters changes nothing; wrong in the
-    undetermined ones, the result takes them (the determined ones then follow from the
-    lines and them) and still has the measured axes at every configuration."""
+    undetermined ones, the result takes those it takes from the template (the others
+    then follow from the lines and them) and still has the measured axes at every
+    configuration."""
     rng = np.random.default_rng(200 + seed)
     for _ in range(30):
         n = int(rng.integers(2, 8))
@@ -191,6 +193,9 @@ def test_determined_parameters_come_from_the_lines(seed):
         for base in (None, W):
             und = set(undetermined_by_lines(arm, base_known=base is not None))
             free = np.array([p in und for p in arm.param_names])
+            exact = lines_to_arm(lines, q, types_of(arm), template=arm, base2world=base)
+            taken = np.array([p in exact.from_template for p in arm.param_names])
+            assert set(exact.from_template) <= und
             kinds = np.array(arm.param_kinds)
             small = rng.normal(size=arm.n_params) * 2e-3
             big = rng.normal(size=arm.n_params) * np.where(kinds == "angle", 0.2, 0.1)
@@ -204,10 +209,124 @@ def test_determined_parameters_come_from_the_lines(seed):
             wrong_und = arm.with_params(arm.params + np.where(free, big, 0.0))
             res = lines_to_arm(lines, q, types_of(arm), template=wrong_und, base2world=base)
             assert set(res.undetermined) == und
+            assert res.from_template == exact.from_template
             if not res.base_gauge:
-                assert param_diff(res.arm, wrong_und)[free].max(initial=0.0) < 1e-9
+                assert param_diff(res.arm, wrong_und)[taken].max(initial=0.0) < 1e-9
             for q2 in rng.uniform(-2.5, 2.5, (2, n)):
                 assert max_axis_error(arm, res, W, q2) < 1e-9
+
+
+def wrong_everywhere(arm, rng, scale=0.01):
+    return arm.with_params(arm.params + rng.normal(size=arm.n_params) * scale)
+
+
+def undetermined_mask(arm, res):
+    return np.array([p in res.undetermined for p in arm.param_names])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_every_parameter_not_listed_is_fixed_by_the_lines(seed):
+    """Exact axes of a random mixed arm, a template wrong in every parameter: every
+    parameter not listed undetermined is the true one (the listed ones followed the
+    template: the d and a behind a placed prismatic axis, the d after parallel axes)."""
+    rng = np.random.default_rng(600 + seed)
+    kinds = ["generic", "prismatic", "parallel", "coincident", "hayati", "intersecting"]
+    for k in range(40):
+        n = int(rng.integers(3, 8))
+        arm = random_arm(rng, n, None if k % 2 else
+                         list(rng.choice(kinds, n, p=[0.4, 0.3, 0.1, 0.05, 0.1, 0.05])))
+        q = rng.uniform(-1.5, 1.5, n)
+        W = random_pose(rng)
+        lines = arm_to_lines(arm, q, W)
+        for base in (None, W):
+            res = lines_to_arm(lines, q, types_of(arm), template=wrong_everywhere(arm, rng),
+                               base2world=base)
+            assert set(res.from_template) <= set(res.undetermined)
+            assert set(res.undetermined) == set(undetermined_by_lines(
+                arm, base_known=base is not None))
+            fixed = ~undetermined_mask(arm, res)
+            assert param_diff(res.arm, arm)[fixed].max(initial=0.0) < 1e-9, (arm, res.arm)
+            assert max_axis_error(arm, res, W, rng.uniform(-2, 2, n)) < 1e-9
+
+
+def test_prismatic_axes_gauge_is_reported_and_well_conditioned():
+    """Behind the prismatic joint 2 of an R-P-R-P-R-R arm, frame 0's slide moves j2.a
+    some 300 times more than j2.d: j2.a absorbs it. (j2.d did: j2.a then came out 300
+    times j2.d's template error off, and was not listed undetermined.)"""
+    nominal = prism5()
+    rng = np.random.default_rng(14)
+    kinds = np.array(nominal.param_kinds)
+    truth = nominal.with_params(nominal.params + rng.normal(size=nominal.n_params)
+                                * np.where(kinds == "angle", 0.003, 0.0005))
+    q = rng.uniform(-0.5, 0.5, 6)
+    W = random_pose(rng)
+    lines = arm_to_lines(truth, q, W)
+    res = lines_to_arm(lines, q, template=nominal)
+    und = undetermined_mask(truth, res)
+    assert {"j2.d", "j2.a", "j4.d", "j4.a", "j5.d"} <= set(res.undetermined)
+    assert "j2.a" in res.from_template and "j2.d" not in res.from_template
+    assert param_diff(res.arm, truth)[~und].max() < 1e-9
+    # no template error is amplified: each length is as near the truth as the template's
+    lengths = kinds == "length"
+    assert param_diff(res.arm, truth)[lengths].max() < \
+        2 * param_diff(nominal, truth)[lengths].max()
+    assert max_axis_error(truth, res, W, rng.uniform(-1, 1, 6)) < 1e-12
+
+
+def test_hayati_link_meeting_its_axis_behind_a_free_height():
+    """A coincident link (free height and x) and then a Hayati link whose next axis
+    meets the previous one (a = 0 only at the true height): its theta_offset and a (and
+    alpha, beta, which are only fixed off that point) are undetermined, whatever the
+    template; the next theta too."""
+    arm = Arm("ch", (Joint("j1", a=0.1, d=0.2, alpha=1.0),
+                     Joint("j2", a=0.0, d=0.25, alpha=0.0, theta_offset=-2.6),
+                     Joint("j3", a=0.0, alpha=0.004, theta_offset=2.9, beta=0.007),
+                     Joint("j4", a=0.2, d=0.18, alpha=0.8, theta_offset=-2.4),
+                     Joint("j5")))
+    rng = np.random.default_rng(15)
+    q = rng.uniform(-1, 1, 5)
+    W = random_pose(rng)
+    lines = arm_to_lines(arm, q, W)
+    expected = {"j2.theta_offset", "j2.d", "j3.theta_offset", "j3.a", "j3.alpha",
+                "j3.beta", "j4.theta_offset", "j4.d"}
+    for tmpl in (arm, wrong_everywhere(arm, rng)):
+        res = lines_to_arm(lines, q, template=tmpl)
+        assert expected <= set(res.undetermined)
+        assert set(res.undetermined) == set(undetermined_by_lines(arm))
+        assert param_diff(res.arm, arm)[~undetermined_mask(arm, res)].max() < 1e-9
+        assert max_axis_error(arm, res, W, rng.uniform(-2, 2, 5)) < 1e-12
+
+
+def test_frame_0_placed_behind_prismatic_runs_and_hayati_link_1():
+    """Two arms whose frame 0 placement failed ('did not converge') with any template:
+    three prismatic joints in a row behind a Hayati link 1, and a Hayati link 1 with
+    its axis 2 prismatic; one sign of the first common normal has no solution."""
+    P = dict(type="prismatic")
+    arms = [
+        Arm("a", (Joint("j1", a=0.375, alpha=1.544, theta_offset=0.797, beta=1e-6),
+                  Joint("j2", a=0.160, d=-0.249, alpha=2.820, theta_offset=0.754),
+                  Joint("j3", a=0.178, d=0.299, alpha=-2.881, theta_offset=-0.068, **P),
+                  Joint("j4", a=0.465, d=-0.199, alpha=-2.883, theta_offset=2.037, **P),
+                  Joint("j5", a=-0.107, d=-0.220, alpha=-1.210, theta_offset=-2.775, **P),
+                  Joint("j6", a=-0.376, d=0.074, alpha=1.477, theta_offset=-1.455),
+                  Joint("j7", a=-0.366, d=0.053, alpha=2.380, theta_offset=2.339))),
+        Arm("b", (Joint("j1", a=0.468, alpha=1.562, theta_offset=2.372, beta=0.01),
+                  Joint("j2", a=-0.339, d=0.060, alpha=1.582, theta_offset=0.893, **P),
+                  Joint("j3", a=0.360, alpha=-1.528, theta_offset=2.070, beta=1e-6),
+                  Joint("j4", a=-0.079, d=-0.138, alpha=1.800, theta_offset=0.623, **P),
+                  Joint("j5", a=-0.219, d=0.274, alpha=1.856, theta_offset=2.036, **P),
+                  Joint("j6", a=-0.467, d=-0.241, alpha=0.702, theta_offset=1.456),
+                  Joint("j7", a=-0.108, d=0.144, alpha=1.004, theta_offset=-0.659)))]
+    rng = np.random.default_rng(16)
+    for arm in arms:
+        q = rng.uniform(-2, 2, arm.n)
+        W = random_pose(rng)
+        lines = arm_to_lines(arm, q, W)
+        exact = lines_to_arm(lines, q, template=arm)
+        assert param_diff(exact.arm, arm).max() < 1e-9 and np.allclose(exact.base2world, W)
+        res = lines_to_arm(lines, q, template=wrong_everywhere(arm, rng))
+        assert param_diff(res.arm, arm)[~undetermined_mask(arm, res)].max() < 1e-9
+        assert max_axis_error(arm, res, W, rng.uniform(-2, 2, arm.n)) < 1e-9
 
 
 @pytest.mark.parametrize("seed", range(2))
@@ -250,7 +369,7 @@ def test_ur5_negative_a_kept_with_template_and_positive_without():
     assert param_diff(res.arm, arm).max() < 1e-12
     assert res.arm.joints[1].a == pytest.approx(-0.425) and res.arm.joints[2].a < 0
     assert undetermined_by_lines(arm) == ["j1.theta_offset", "j1.d", "j2.d", "j3.d",
-                                          *[f"j6.{f}" for f in LAST]]
+                                          "j4.d", *[f"j6.{f}" for f in LAST]]
     bare = lines_to_arm(lines, q, types_of(arm))
     assert bare.arm.joints[1].a == pytest.approx(0.425)
     assert bare.arm.joints[2].a == pytest.approx(0.39225)
@@ -282,7 +401,8 @@ def test_parallel_dh_d_taken_from_template_only_the_sum_is_fixed():
     q = rng.uniform(-1, 1, 6)
     W = random_pose(rng)
     lines = arm_to_lines(arm, q, W)
-    assert undetermined_by_lines(arm) == ["j1.theta_offset", "j1.d", "j2.d",
+    # only j2.d + j3.d is fixed: j2.d is the template's, j3.d follows it
+    assert undetermined_by_lines(arm) == ["j1.theta_offset", "j1.d", "j2.d", "j3.d",
                                           *[f"j6.{f}" for f in LAST]]
     tmpl = arm.with_params(arm.params + np.eye(24)[5] * 0.05)     # j2.d + 5 cm
     res = lines_to_arm(lines, q, template=tmpl)
@@ -301,9 +421,11 @@ def test_coincident_axes():
                     Joint("j4", a=0.1, d=0.0, alpha=0.6), Joint("j5")))
     q = rng.uniform(-1, 1, 5)
     W = random_pose(rng)
-    # link 1's freedoms are coincident ones; frame 0's turn and slide go to link 2
+    # link 1's freedoms are coincident ones; frame 0's turn and slide go to link 2;
+    # link 3's go to link 4 (only the sums of theta and of d are fixed)
     assert undetermined_by_lines(arm) == ["j1.theta_offset", "j1.d", "j2.theta_offset",
                                           "j2.d", "j3.theta_offset", "j3.d",
+                                          "j4.theta_offset", "j4.d",
                                           *[f"j5.{f}" for f in LAST]]
     lines = arm_to_lines(arm, q, W)
     res = lines_to_arm(lines, q, template=arm)
@@ -319,12 +441,14 @@ def test_coincident_axes():
 def test_prismatic_joints():
     rng = np.random.default_rng(9)
     P = dict(type="prismatic")
-    # a middle prismatic joint: link 2 places it (d, a from the template)
+    # a middle prismatic joint: link 2 places it (d, a from the template); link 3's d
+    # and a and link 4's d follow that placement
     mid = Arm("m", (Joint("j1", a=0.1, d=0.2, alpha=1.0),
                     Joint("j2", a=0.3, d=0.1, alpha=0.8, theta_offset=0.5),
                     Joint("j3", a=0.05, d=0.4, alpha=-0.7, theta_offset=0.2, **P),
                     Joint("j4", a=0.2, d=0.1, alpha=1.3), Joint("j5")))
     assert undetermined_by_lines(mid) == ["j1.theta_offset", "j1.d", "j2.d", "j2.a",
+                                          "j3.d", "j3.a", "j4.d",
                                           *[f"j5.{f}" for f in LAST]]
     # a leading prismatic joint (a rail): link 1 is all template but alpha; frame 1's
     # slide along axis 2 goes to link 2's d
@@ -380,11 +504,13 @@ def test_hayati_first_link_and_exactly_parallel_chain():
     assert res.base_gauge == ("slide",)
     assert res.undetermined == ("j1.theta_offset", *[f"j3.{f}" for f in LAST])
     assert param_diff(res.arm, planar).max() < 1e-12
-    # a Hayati link 1 followed by skew axes: frame 0's slide goes to link 2's d
+    # a Hayati link 1 followed by skew axes: frame 0's slide goes to link 2's d; it
+    # moves o_1 along axis 2, so link 1's a, alpha, beta and link 2's theta follow it
     arm = Arm("h", (Joint("j1", a=0.4, alpha=0.01, beta=-0.02, theta_offset=0.2),
                     Joint("j2", a=0.1, d=0.3, alpha=1.0), Joint("j3", a=0.1, alpha=0.5),
                     Joint("j4")))
-    assert undetermined_by_lines(arm) == ["j1.theta_offset", "j2.d",
+    assert undetermined_by_lines(arm) == ["j1.theta_offset", "j1.a", "j1.alpha", "j1.beta",
+                                          "j2.theta_offset", "j2.d",
                                           *[f"j4.{f}" for f in LAST]]
 
 
@@ -397,7 +523,7 @@ def test_base2world_given_fixes_link_1_and_is_snapped():
     wrong = arm.with_params(arm.params + np.r_[0.3, 0.1, 0.0, 0.0, np.zeros(20)])
     res = lines_to_arm(lines, q, template=wrong, base2world=W)
     assert param_diff(res.arm, arm)[:20].max() < 1e-12 and np.allclose(res.base2world, W)
-    assert undetermined_by_lines(arm, base_known=True) == ["j2.d",
+    assert undetermined_by_lines(arm, base_known=True) == ["j2.d", "j3.d",
                                                            *[f"j6.{f}" for f in LAST]]
     # a guess a little off axis 1 is moved onto it
     tilt = pose_to_transform([0.0, 0.002, 0.0], [1e-3, 0.0, 0.0])
@@ -430,15 +556,14 @@ def test_last_frame_hint():
             assert np.allclose(shift[:2, 3], 0.0, atol=1e-9)
         else:
             assert np.allclose(bare.last2world, hint, atol=1e-9)
-        if not bare.base_gauge:
-            assert not any(p.startswith(f"j{n}.") for p in bare.undetermined)
+        assert not any(p.startswith(f"j{n}.") for p in bare.from_template)
         res = lines_to_arm(lines, q, template=arm, last2world=hint)
         if not res.base_gauge:
             assert param_diff(res.arm, arm).max() < 1e-9
         for q2 in rng.uniform(-2, 2, (2, n)):
             assert max_axis_error(arm, bare, W, q2) < 1e-9
     assert undetermined_by_lines(puma(), last_known=True) == ["j1.theta_offset", "j1.d",
-                                                              "j2.d"]
+                                                              "j2.d", "j3.d"]
 
 
 def test_template_names_limits_and_units_are_kept():

@@ -48,9 +48,14 @@ Frame 0 and the last frame
 - otherwise frame 0 may turn about and slide along axis 1. The turn is fixed so that
   the theta_offset of the first link that turns with it (among links whose x the lines
   fix up to sign) equals the template's (0 without a template); the slide so that the d
-  of the first DH link that moves with it (among those whose d the lines fix) equals the
-  template's (0). A small Newton solve does this (one step when, as usual, the two are
-  link 1's theta_offset and d). For the usual arm, without a template: x_0 = x_1 at
+  (or, with a template, the a of a common normal) that moves most with it, among those
+  of DH links not taken from the template, equals the template's (0): behind a
+  prismatic joint the slide can move an a 300 times more than the next d, whose
+  template error would then reach that a 300 times larger. A small Newton solve does
+  this (one step when, as usual, the two are link 1's theta_offset and d); if it fails
+  (an absorber stops responding on the way), the absorbers are chosen again where it
+  stopped, and a sign of the first common normal whose solve fails is dropped. For the
+  usual arm, without a template: x_0 = x_1 at
   q_1 = 0 and o_0 is the foot of the common normal of axes 1 and 2. A turn or slide no
   link absorbs (``base_gauge``) is set by reference: x_0 is W's x axis made normal to u_1
   (W's y if nearly parallel), o_0 the given point of axis 1. With a template, both signs
@@ -68,22 +73,31 @@ Frame 0 and the last frame
   zeros (frame n = frame n-1 turned by q_n).
 
 What lines cannot determine (:func:`undetermined_by_lines`, ``result.undetermined``):
-the last link's four parameters (the tool frame; "n/a" in the seed paper); with frame 0
-unknown, the theta_offset and d that absorb its turn and slide (usually link 1's: "n/a");
-the d of a parallel DH link (along parallel axes only the sum of the d's counts);
-theta_offset and d of a coincident link; the d and a (and theta if parallel) of the link
-that places a prismatic axis, and d, a, theta_1 of leading prismatic links; theta of a
-Hayati link whose next axis meets o_{j-1}, and theta and a of one whose next axis is
-prismatic. All are taken from the template
-(zeros without one). Also listed: any parameter that still moves with an unabsorbed turn
-or slide of frame 0 (for example the alpha, beta of non-exactly-parallel Hayati links when
-every link before the last is Hayati, parallel or prismatic); those depend on the
-reference choice above. Every other parameter is a function of the lines and these.
+every parameter that differs between two arms with these axes (with frame 0 unknown,
+from any frame 0). These are taken from the template (zeros without one;
+``result.from_template``): the last link's four parameters (the tool frame; "n/a" in
+the seed paper); with frame 0 unknown, the theta_offset and d (or a) that absorb its
+turn and slide (usually link 1's: "n/a"); the d of a parallel DH link; theta_offset and
+d of a coincident link; the d and a (and theta if parallel) of the link that places a
+prismatic axis, and d, a, theta_1 of leading prismatic links; theta of a Hayati link
+whose next axis meets o_{j-1}, and theta and a of one whose next axis is prismatic.
+And the parameters that move with those or with an unabsorbed turn or slide of frame 0
+(the reference choice above), found by rebuilding the arm with each such value a step
+(``SENSITIVITY_STEP``) away: the next d along parallel axes (only the sum of the d's
+counts), the next theta after a coincident link (only the sum of the thetas), d and a
+of the link from a placed prismatic axis and the next d, the a, alpha, beta of a Hayati
+link 1 and the next theta (frame 0's slide moves o_1 along axis 2), and so on. A link
+whose x is along an offset that such a value scales without turning it (a parallel or
+Hayati link whose axes meet, behind a free height) can reach a = 0, where x is free: its
+theta (alpha, beta if Hayati) and what follows a turn of its frame are listed too. Every
+other parameter is fixed by the lines: it equals the true arm's whatever the template
+(up to the sign conventions above).
 """
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -98,6 +112,10 @@ DEFAULT_COINCIDENT_TOL = 1e-9    # m: distance below which parallel axes coincid
 DEFAULT_HAYATI_ANGLE = np.radians(2.0)   # rad: hayati='auto' uses Hayati below this angle
 HAYATI_MIN_COS = 1e-3            # |u_j . u_{j+1}| a Hayati link needs (plane intersection)
 MAX_BASE_SNAP = 0.1              # rad: largest correction of a given base2world's z axis
+SENSITIVITY_STEP = 1e-3          # rad or m: change of a template value to see what follows it
+SENSITIVITY_TOL = 1e-11          # rad or m: a larger change (for that step) follows it
+_FIELDS = ("theta_offset", "d", "a", "alpha", "beta")   # the columns of _params
+_COLUMN = {f: c for c, f in enumerate(_FIELDS)}
 
 
 # --- lines -----------------------------------------------------------------------------
@@ -209,8 +227,9 @@ class LinesToArmResult:
     """What :func:`lines_to_arm` built.
 
     ``arm``: the model; ``base2world``: pose of its frame 0 in W; ``last2world``: pose of
-    its frame n in W at q; ``undetermined``: names of the parameters the lines did not fix
-    (taken from the template, the last frame hint or the zero rules), in parameter order;
+    its frame n in W at q; ``undetermined``: names of the parameters the lines do not fix,
+    in parameter order: those taken from the template (or the zero rules),
+    ``from_template``, and those that move with them or with a ``base_gauge``;
     ``axis_errors``: (n, 2) angle (rad) and distance (m) between each given axis and the
     model's (0 up to rounding unless axes were snapped to parallel by ``parallel_tol``);
     ``base_gauge``: 'turn' (about axis 1) and/or 'slide' (along it) if no parameter absorbed
@@ -223,6 +242,7 @@ class LinesToArmResult:
     undetermined: tuple[str, ...]
     axis_errors: np.ndarray
     base_gauge: tuple[str, ...] = ()
+    from_template: tuple[str, ...] = ()
 
 
 # --- small geometry helpers ----------------------------------------------------------------
@@ -288,6 +308,7 @@ class _Link:
     beta: float | None
     free: tuple[str, ...] = ()   # fields taken from the template / zero rules
     x_fixed: bool = False        # x of the next frame fixed by the lines (up to sign)
+    x_by_offset: bool = False    # x along the next axis's offset (size a) from o_{j-1}
 
 
 @dataclass
@@ -314,6 +335,21 @@ class _Builder:
         self.hint = hint
         self.ptol = parallel_tol
         self.ctol = coincident_tol
+        self.twist = {}         # link index -> turn of the frame it builds about its z
+
+    def nudged(self, i, field, h) -> "_Builder":
+        """A copy whose template value of link i's ``field`` is larger by h."""
+        other = copy.copy(self)
+        other.g = self.g.copy()
+        other.g[i, _COLUMN[field]] += h
+        return other
+
+    def twisted(self, i, h) -> "_Builder":
+        """A copy that turns the frame link i builds about its z by h (what the free x of
+        a link with a = 0 would do)."""
+        other = copy.copy(self)
+        other.twist = {**self.twist, i: h}
+        return other
 
     # reference values of link i at q: theta and d include the joint reading
     def ref(self, i):
@@ -341,7 +377,7 @@ class _Builder:
         force = hint_x is not None
         cr = _cross(u, v)
         sn, cs = float(np.linalg.norm(cr)), float(u @ v)
-        free, x_fixed, d, beta = [], False, 0.0, None
+        free, x_fixed, d, beta, by_offset = [], False, 0.0, None, False
         if self.hayati[i]:
             if abs(cs) < HAYATI_MIN_COS:
                 raise ValueError(f"joint {self.names[i]}: a Hayati link needs nearly parallel "
@@ -357,7 +393,7 @@ class _Builder:
                 wn = float(np.linalg.norm(w))
                 if wn > self.ctol:
                     xc = self.decide(w / wn, x_ref, 1.0, state, force) * w / wn
-                    a, x_fixed = float(w @ xc), True
+                    a, x_fixed, by_offset = float(w @ xc), True, True
                 else:
                     xc, a, free = x_ref, 0.0, ["theta_offset"]
             theta = _angle_about(xp, xc, u)
@@ -403,14 +439,14 @@ class _Builder:
                     d, free = d_ref, ["d"]
                     if wn > self.ctol:
                         x = self.decide(w / wn, x_ref, 1.0, state, force) * w / wn
-                        a, x_fixed = float(w @ x), True
+                        a, x_fixed, by_offset = float(w @ x), True, True
                     else:
                         x, a, free = x_ref, 0.0, ["theta_offset", "d"]
             theta = _angle_about(xp, x, u)
             alpha = float(np.arctan2(cr @ x, cs))
         if x_fixed:
             state.free_rotation = False
-        link = _Link(theta, d, a, alpha, beta, tuple(free), x_fixed)
+        link = _Link(theta, d, a, alpha, beta, tuple(free), x_fixed, by_offset)
         return link, F @ _link_matrix(theta, d, a, alpha, beta)
 
     def last(self, F, state) -> tuple[_Link, np.ndarray]:
@@ -443,6 +479,8 @@ class _Builder:
         for i in range(m, self.n - 1):
             links[i], F = self.step(i, F, self.dirs[i + 1], self.points[i + 1],
                                     not self.rev[i + 1], self.ref(i), state)
+            if i in self.twist:
+                F = F @ _link_matrix(self.twist[i], 0.0, 0.0, 0.0)
             frames[i + 1] = F
         links[-1], frames[-1] = self.last(F, state)
         return frames, links, state
@@ -592,20 +630,11 @@ def lines_to_arm(lines: Sequence[Line], q, joint_types: Sequence[str] | None = N
             raise ValueError("last2world must be a finite 4x4 transform")
     b = _Builder(lines, q, types, kinds, names, guide, template is not None, hint,
                  float(parallel_tol), float(coincident_tol))
-
-    undetermined, gauge = set(), ()
-    if base2world is not None:
-        F0 = _snap_base(base2world, lines[0], types[0] == "revolute")
-        frames, links, _ = b.forward(F0, 0, False, 1.0)
-    else:
-        m = next((i for i, t in enumerate(types) if t == "revolute"), n)
-        m = 0 if m == n else m          # all prismatic: start from axis 1's given point
-        candidates = [_place_root(b, m, 1.0)]
-        if candidates[0][2]:            # a free common-normal sign: try the other one too
-            candidates.append(_place_root(b, m, -1.0))
-        frames, links, _, absorbers, gauge = min(
-            candidates, key=lambda c: _distance(_params(b, c[1], template), guide))
-        undetermined |= absorbers
+    F0 = None if base2world is None else _snap_base(base2world, lines[0],
+                                                    types[0] == "revolute")
+    frames, links, _, root, gauge = _build_best(b, F0, template, guide)
+    taken = _taken(links, root)
+    undetermined = taken | _dependents(b, root, gauge, frames, links, taken)
 
     P = _params(b, links, template)
     base_joints = template.joints if template is not None else [None] * n
@@ -617,14 +646,19 @@ def lines_to_arm(lines: Sequence[Line], q, joint_types: Sequence[str] | None = N
                             d=0.0 if kinds[i] else float(d), alpha=float(al),
                             theta_offset=float(th), beta=float(be) if kinds[i] else None,
                             limits=limits))
-        undetermined |= {f"{names[i]}.{f}" for f in links[i].free}
     arm = Arm(name=name or (template.name if template is not None else "arm"),
               joints=tuple(joints), units=template.units if template is not None else SI)
     base = frames[0]
-    order = [p for p in arm.param_names if p in undetermined]
     errors = axis_errors(arm_to_lines(arm, q, base), lines, types)
     return LinesToArmResult(arm=arm, base2world=base, last2world=base @ forward(arm, q)[0],
-                            undetermined=tuple(order), axis_errors=errors, base_gauge=gauge)
+                            undetermined=_named(arm, undetermined), axis_errors=errors,
+                            base_gauge=gauge, from_template=_named(arm, taken))
+
+
+def _named(arm: Arm, pairs) -> tuple[str, ...]:
+    """Parameter names of the (link index, field)s ``pairs``, in parameter order."""
+    return tuple(f"{j.name}.{f}" for i, j in enumerate(arm.joints) for f in j.fields
+                 if (i, f) in pairs)
 
 
 def _snap_base(base2world, line1: Line, revolute: bool) -> np.ndarray:
@@ -646,38 +680,64 @@ def _snap_base(base2world, line1: Line, revolute: bool) -> np.ndarray:
     return F
 
 
-def _place_root(b: _Builder, m: int, sigma0: float):
+def _place_root(b: _Builder, m: int, sigma0: float, absorbers=None, start=(0.0, 0.0)):
     """Place the root frame m (frame 0 unless joints 1..m are prismatic), build the arm.
 
     The root's turn phi about and slide s along its axis are solved so that the absorbing
-    theta_offset and d (module docstring) take the template's values. Returns (frames,
-    links, whether the free sign ``sigma0`` was used, undetermined names, base gauge).
+    theta_offset and length (module docstring; ``absorbers`` (kt, kd) to reuse a choice)
+    take the template's values, from (phi, s) = ``start``. If that fails (the absorbers
+    stop responding on the way: e.g. a Hayati link 1 whose axes meet fixes its x only off
+    the meeting point), the absorbers are chosen again where the solve stopped, once.
+    Returns (frames, links, whether the free sign ``sigma0`` was used, absorbers, base
+    gauge, (phi, s)).
     """
     def run(phi, s):
         F, free_rot, used_root = b.root(m, phi, s, sigma0)
         frames, links, state = b.forward(F, m, free_rot, sigma0)
         return frames, links, state.used_sigma0 or used_root, free_rot
 
-    frames, links, _, free_rot = run(0.0, 0.0)
-    fwd = range(m, b.n - 1)
-    # The absorbers: the first link whose theta_offset responds to the turn (among links
-    # whose x the lines fix) and the first whose d responds to the slide (among links
-    # whose d the lines fix); responses are 1 or 0 up to rounding in exact geometry.
     h = 1e-4
-    kt = kd = None
-    turned = slid = None
-    if free_rot:
-        turned = run(h, 0.0)[1]
-        kt = next((i for i in fwd if links[i].x_fixed
-                   and abs(_wrap(turned[i].theta - links[i].theta)) > 1e-6 * h), None)
-    slid = run(0.0, h)[1]
-    kd = next((i for i in fwd if links[i].beta is None and "d" not in links[i].free
-               and abs(slid[i].d - links[i].d) > 1e-6 * h), None)
+    for attempt in range(2):
+        phi, s = start
+        links, free_rot = run(phi, s)[1::2]
+        turned = run(phi + h, s)[1] if free_rot else None
+        slid = run(phi, s + h)[1]
+        kt, kd = absorbers if absorbers is not None else \
+            _root_absorbers(b, m, links, turned, slid, h)
+        try:
+            phi, s = _solve_absorbers(b, run, start, links, turned, slid, kt, kd, h)
+            break
+        except _RootFailure as e:
+            if absorbers is not None or attempt:
+                raise ValueError(str(e)) from None
+            start = e.where
 
+    def full(phi, s):
+        frames, links, used, _ = run(phi, s)
+        b.backward(frames, links, m)
+        return frames, links, used
+
+    frames, links, used = full(phi, s)
+    # a turn or slide of the root that no parameter absorbs is a choice of base2world
+    # (the reference rule): the base gauge
+    gauge = ("turn",) * (free_rot and kt is None) + ("slide",) * (kd is None)
+    return frames, links, used, (kt, kd), gauge, (phi, s)
+
+
+class _RootFailure(ValueError):
+    """The root's turn and slide were not solved; ``where``: (phi, s) where it stopped."""
+
+    def __init__(self, message, where):
+        super().__init__(message)
+        self.where = where
+
+
+def _solve_absorbers(b, run, start, links, turned, slid, kt, kd, h):
+    """(phi, s) from ``start`` (where ``links``, ``turned``, ``slid`` were built) at which
+    the absorbers kt, kd take the template's values."""
     def unpack(z):
-        phi = z[0] if kt is not None else 0.0
-        s = z[-1] if kd is not None else 0.0
-        return phi, s
+        return (start[0] + (z[0] if kt is not None else 0.0),
+                start[1] + (z[-1] if kd is not None else 0.0))
 
     def resid_of(lk):
         r = []
@@ -685,79 +745,216 @@ def _place_root(b: _Builder, m: int, sigma0: float):
             th_off = lk[kt].theta - (b.q[kt] if b.rev[kt] else 0.0)
             r.append(float(_wrap(th_off - b.g[kt, 0])))
         if kd is not None:
-            r.append(lk[kd].d - (0.0 if b.rev[kd] else b.q[kd]) - b.g[kd, 1])
+            i, f = kd
+            value = lk[i].d - (0.0 if b.rev[i] else b.q[i]) if f == "d" else lk[i].a
+            r.append(value - b.g[i, _COLUMN[f]])
         return np.array(r)
 
-    def resid(z):
-        return resid_of(run(*unpack(z))[1])
+    k = (kt is not None) + (kd is not None)
+    if not k:
+        return start
+    r0 = resid_of(links)
+    cols = []
+    if kt is not None:
+        cols.append(_angle_first(resid_of(turned) - r0, kt))
+    if kd is not None:
+        cols.append(_angle_first(resid_of(slid) - r0, kt))
+    tol = 1e-13 * (1.0 + max(abs(L.d) for L in links if L is not None))  # d may be large
+    return unpack(_solve_root(lambda z: resid_of(run(*unpack(z))[1]), r0,
+                              np.array(cols).T / h, kt, tol, unpack))
 
-    def diff(r1, r2):
-        dr = r1 - r2
-        if kt is not None:          # the turn residual is an angle
-            dr[0] = _wrap(dr[0])
-        return dr
+
+def _root_absorbers(b, m, links, turned, slid, h):
+    """(kt, kd): the first link whose theta_offset responds to the root's turn (among
+    links whose x the lines fix) and the (link, 'd' or 'a') of a DH link, not taken from
+    the template, that moves most with its slide (the first on a tie; the best
+    conditioned: e.g. behind a prismatic joint the slide may move an ``a`` 300 times
+    more than the next ``d``). Responses are 1 or 0 up to rounding in the usual cases.
+    An ``a`` only with a template (without one a >= 0, not smooth at 0) and not one
+    along an offset (``x_by_offset``: a = |offset|)."""
+    fwd = range(m, b.n - 1)
+    kt = None
+    if turned is not None:
+        kt = next((i for i in fwd if links[i].x_fixed
+                   and abs(_wrap(turned[i].theta - links[i].theta)) > 1e-6 * h), None)
+    kd, best = None, 1e-6 * h
+    for i in fwd:
+        if links[i].beta is not None:
+            continue
+        for f in ("d", "a") if b.guided and not links[i].x_by_offset else ("d",):
+            move = abs(getattr(slid[i], f) - getattr(links[i], f))
+            if f not in links[i].free and move > best * (1.0 + 1e-6):
+                kd, best = (i, f), move
+    return kt, kd
+
+
+def _angle_first(dr, kt):
+    """A residual difference with its turn entry (first, if any) wrapped."""
+    if kt is not None:
+        dr[0] = _wrap(dr[0])
+    return dr
+
+
+def _solve_root(resid, r, J, kt, tol, unpack):
+    """Newton for the root's (turn, slide) from residual r at 0: chord steps with ``J``;
+    a step that fails to halve the residual is retried (or, if J was fresh, taken) with
+    J refreshed by central differences. A failure is a :class:`_RootFailure` at
+    ``unpack(z)``."""
+    h = 1e-4
 
     def jacobian(z):
-        cols = []
-        for c in range(k):
-            e = np.zeros(k)
-            e[c] = h
-            cols.append(diff(resid(z + e), resid(z - e)) / (2 * h))
-        return np.array(cols).T
+        return np.array([_angle_first(resid(z + e) - resid(z - e), kt) / (2 * h)
+                         for e in np.eye(len(z)) * h]).T
 
-    k = (kt is not None) + (kd is not None)
-    z = np.zeros(k)
-    if k:
-        # chord (simplified Newton) iterations; the residuals are affine in the common
-        # cases (slope -1), so the first step usually lands on the solution
-        r0 = resid_of(links)
-        cols = []
-        if kt is not None:
-            cols.append(diff(resid_of(turned), r0))
-        if kd is not None:
-            cols.append(diff(resid_of(slid), r0))
-        J = np.array(cols).T / h
-        r = r0
-        tol = 1e-13 * (1.0 + max(abs(L.d) for L in links if L is not None))  # d may be large
-        for it in range(60):
-            if np.max(np.abs(r)) < tol:
-                break
-            if it in (8, 30):
-                J = jacobian(z)
-            if abs(np.linalg.det(J)) < 1e-8:
-                raise ValueError("cannot place frame 0 from these lines (its turn or slide "
-                                 "moves no parameter); give base2world")
-            z = z - np.linalg.solve(J, r)
-            r = resid(z)
-        if np.max(np.abs(r)) > 1e3 * tol:
-            raise ValueError("placing frame 0 did not converge; give base2world")
+    z, fresh = np.zeros(len(r)), False
+    for _ in range(60):
+        if np.max(np.abs(r)) < tol:
+            return z
+        if abs(np.linalg.det(J)) < 1e-8:
+            raise _RootFailure("cannot place frame 0 from these lines (its turn or slide "
+                               "moves no parameter); give base2world", unpack(z))
+        z_new = z - np.linalg.solve(J, r)
+        r_new = resid(z_new)
+        halved = np.max(np.abs(r_new)) <= 0.5 * np.max(np.abs(r))
+        if halved or fresh:
+            z, r = z_new, r_new
+        fresh = not halved
+        if fresh:
+            J = jacobian(z)
+    if np.max(np.abs(r)) > 1e3 * tol:
+        raise _RootFailure("placing frame 0 did not converge; give base2world", unpack(z))
+    return z
 
-    def full(phi, s):
-        frames, links, used, _ = run(phi, s)
-        b.backward(frames, links, m)
-        return frames, links, used
 
-    phi, s = unpack(z)
-    frames, links, used = full(phi, s)
-    names, undetermined, gauge = b.names, set(), []
-    if kt is not None:
-        undetermined.add(f"{names[kt]}.theta_offset")
-    if kd is not None:
-        undetermined.add(f"{names[kd]}.d")
-    # A turn or slide of the root that no parameter absorbs is a choice of base2world
-    # (the reference rule); the parameters that still move with it are undetermined too.
-    P0 = _params(b, links, None)
-    fields = ("theta_offset", "d", "a", "alpha", "beta")
-    for is_free, label, dphi, ds in ((free_rot and kt is None, "turn", 1e-3, 0.0),
-                                     (kd is None, "slide", 0.0, 1e-3)):
-        if not is_free:
+@dataclass(frozen=True, eq=False)
+class _Root:
+    """How frame 0 is placed (kept to rebuild the arm from other template values):
+    given (``F0``), or root frame m with the free sign ``sigma0``, the absorbers (kt, kd)
+    of :func:`_root_absorbers` (None: choose them) and the turn and slide (phi, s) to
+    start from."""
+
+    F0: np.ndarray | None
+    m: int = 0
+    sigma0: float = 1.0
+    absorbers: tuple | None = None
+    start: tuple = (0.0, 0.0)
+
+
+def _build(b: _Builder, root: _Root):
+    """(frames, links, whether the free sign was used, root with its absorbers and
+    solved turn and slide, base gauge)."""
+    if root.F0 is not None:
+        frames, links, _ = b.forward(root.F0, 0, False, 1.0)
+        return frames, links, False, root, ()
+    frames, links, used, absorbers, gauge, start = _place_root(
+        b, root.m, root.sigma0, root.absorbers, root.start)
+    return frames, links, used, replace(root, absorbers=absorbers, start=start), gauge
+
+
+def _build_best(b: _Builder, F0, template, guide):
+    """:func:`_build` from the given frame 0, or with frame 0 placed: if the placement
+    uses the free common-normal sign, both signs are built and the arm nearer the
+    template (all parameters) is kept; a sign whose placement fails is dropped."""
+    if F0 is not None:
+        return _build(b, _Root(F0))
+    m = next((i for i in range(b.n) if b.rev[i]), b.n)
+    m = 0 if m == b.n else m          # all prismatic: start from axis 1's given point
+    built, error = [], None
+    for sigma0 in (1.0, -1.0):
+        try:
+            c = _build(b, _Root(None, m, sigma0))
+        except ValueError as e:
+            error = e
             continue
-        gauge.append(label)
-        D = np.nan_to_num(_params(b, full(phi + dphi, s + ds)[1], None) - P0)
-        D[:, [0, 3, 4]] = _wrap(D[:, [0, 3, 4]])
-        for i, c in zip(*np.nonzero(np.abs(D) > 1e-11)):
-            undetermined.add(f"{names[i]}.{fields[c]}")
-    return frames, links, used, undetermined, tuple(gauge)
+        built.append(c)
+        if not c[2]:                  # the sign was not used: the other gives the same
+            break
+    if not built:
+        raise error
+    return min(built, key=lambda c: _distance(_params(b, c[1], template), guide))
+
+
+def _taken(links, root: _Root) -> set:
+    """The (link, field)s taken from the template: the links' own and the absorbers."""
+    kt, kd = root.absorbers if root.absorbers is not None else (None, None)
+    taken = {(i, f) for i, L in enumerate(links) for f in L.free}
+    if kt is not None:
+        taken.add((kt, "theta_offset"))
+    if kd is not None:
+        taken.add(kd)
+    return taken
+
+
+def _dependents(b: _Builder, root: _Root, gauge, frames, links, taken) -> set:
+    """The (link, field)s that move when one of the template values ``taken`` does, or
+    frame 0 by its unabsorbed ``gauge``: the lines fix them only together with it.
+
+    Also those of a link whose x is along an offset that such a change scales without
+    turning (:func:`_radial`): that offset then vanishes for some value, where a = 0
+    leaves x free (theta, and alpha, beta of a Hayati link, and what follows a turn of
+    its frame)."""
+    P0 = _params(b, links, None)
+    out, singular = set(), set()
+    for other in _perturbed_builds(b, root, gauge, taken):
+        moved = _moved(P0, _params(b, other[1], None))
+        out |= moved
+        singular |= _radial(frames, links, other, moved)
+    for j in sorted(singular):
+        out |= {(j, "theta_offset")}
+        if links[j].beta is not None:
+            out |= {(j, "alpha"), (j, "beta")}
+        twisted = _first_build([b.twisted(j, h) for h in (SENSITIVITY_STEP, -SENSITIVITY_STEP)],
+                               root)
+        if twisted is not None:
+            out |= {(i, f) for i, f in _moved(P0, _params(b, twisted[1], None)) if i > j}
+    return out
+
+
+def _first_build(builders, root: _Root):
+    """(frames, links) of the first of ``builders`` whose frame 0 can be placed, or None."""
+    for builder in builders:
+        try:
+            return _build(builder, root)[:2]
+        except ValueError:
+            continue
+    return None
+
+
+def _perturbed_builds(b: _Builder, root: _Root, gauge, taken):
+    """(frames, links) with each template value in ``taken`` (but the last link's, which
+    move nothing else) a step larger, or smaller if frame 0 cannot be placed so; then
+    with frame 0 turned or slid by a step in its unabsorbed ``gauge``."""
+    for i, f in sorted(taken):
+        if i < b.n - 1:
+            other = _first_build([b.nudged(i, f, h) for h in (SENSITIVITY_STEP,
+                                                              -SENSITIVITY_STEP)], root)
+            if other is not None:
+                yield other
+    phi, s = root.start
+    for label, start in (("turn", (phi + SENSITIVITY_STEP, s)),
+                         ("slide", (phi, s + SENSITIVITY_STEP))):
+        if label in gauge:          # as is: no absorber to solve
+            yield _build(b, replace(root, start=start, absorbers=(None, None)))[:2]
+
+
+def _radial(frames, links, other, moved) -> set:
+    """Links j whose x is along an offset (``x_by_offset``) whose size a the build
+    ``other`` changed without turning frame j+1 (by less than 1e-3 of the relative
+    change of a)."""
+    out = set()
+    for j, L in enumerate(links[:-1]):
+        if L.x_by_offset and (j, "a") in moved:
+            turn = np.max(np.abs(other[0][j + 1][:3, :3] - frames[j + 1][:3, :3]))
+            if turn < 1e-3 * abs(other[1][j].a - L.a) / abs(L.a):
+                out.add(j)
+    return out
+
+
+def _moved(P0, P1) -> set:
+    """The (link, field)s that differ between two (n, 5) tables of :func:`_params`."""
+    D = np.nan_to_num(P1 - P0)
+    D[:, [0, 3, 4]] = _wrap(D[:, [0, 3, 4]])
+    return {(int(i), _FIELDS[c]) for i, c in zip(*np.nonzero(np.abs(D) > SENSITIVITY_TOL))}
 
 
 def undetermined_by_lines(arm: Arm, *, base_known: bool = False,
@@ -765,9 +962,9 @@ def undetermined_by_lines(arm: Arm, *, base_known: bool = False,
     """Names of ``arm``'s parameters that its joint axes alone do not determine.
 
     These are the parameters :func:`lines_to_arm` takes from the template (or sets by
-    its zero rules) for an arm of this structure, plus any that follow frame 0's
-    unabsorbed turn or slide (``base_gauge``). The others follow from the lines and
-    these: with the true values of these, they come back exactly.
+    its zero rules) for an arm of this structure and those that move with them or with
+    frame 0's unabsorbed turn or slide (``base_gauge``). The others come back exactly
+    from the lines, whatever the template.
     ``base_known``: frame 0 is given (base2world), so link 1's theta_offset and d are
     fixed; ``last_known``: frame n is given (last2world). See the module docstring for
     the list of cases.
