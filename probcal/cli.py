@@ -67,8 +67,12 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None
                                                         else argv)))
+    restore = _terminate_as_interrupt()
     try:
         return int(args.func(args) or 0)
+    except Terminated:
+        print("probcal: terminated", file=sys.stderr)
+        return 143
     except ProbcalError as e:
         print(f"probcal: error: {e}", file=sys.stderr)
         return 2
@@ -83,6 +87,27 @@ def main(argv=None) -> int:
         import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    finally:
+        restore()
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is, so that cleanups run as for Ctrl-C (atomic
+    writes remove their temporary files, a batch stops its workers)."""
+
+
+def _terminate_as_interrupt():
+    """Make SIGTERM raise :class:`Terminated` in the main thread; returns the undo."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":

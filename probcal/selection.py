@@ -199,6 +199,12 @@ def fit_candidate(dataset: Dataset, cand: Candidate, methods=None, *,
         hold = held if hold is None else (hold | held)
     result = calibrate(dataset, methods, dh_prior_sigma=prior, hold=hold, start=start,
                        reidentify=reidentify, **kwargs)
+    if cand.rung == "flange":
+        # it started from another fit's estimate: 'before' is where that fit started
+        # (the nominal arm, for the user's fit), not the warm start
+        for key in ("chi2_measurements_before", "position_rms_before"):
+            if key in start.fit:
+                result.fit[key] = start.fit[key]
     if hold is not None:
         names = dataset.arm.param_names
         for i in np.flatnonzero(hold & ~result.identifiability.free):

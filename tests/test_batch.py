@@ -193,12 +193,16 @@ def test_kill_and_resume_gives_every_row_once(tmp_path):
         assert (out / n / "fit.yaml").stat().st_mtime_ns == t
 
 
-def test_ctrl_c_on_a_dask_run_is_one_line(tmp_path):
+@pytest.mark.parametrize("how", ["ctrl-c", "kill"])
+def test_ctrl_c_on_a_dask_run_is_one_line(tmp_path, how):
     """Ctrl-C reaches the whole process group: the local Dask workers ignore it (they
-    printed a KeyboardInterrupt traceback each) and the command says 'interrupted'."""
+    printed a KeyboardInterrupt traceback each) and the command says 'interrupted'.
+    SIGTERM (kill PID) to the command alone: 'terminated', exit 143 (it died with -15,
+    leaving its workers to be killed)."""
     out = tmp_path / "MC"
     proc = subprocess.Popen([*PROBCAL, "batch", "simulate", "--arm", "sarcos5", "--seeds",
-                             "0:5000", "--poses", "60", "--out", str(out), "--workers", "2"],
+                             "0:5000", "--poses", "60", "--out", str(out), "--workers", "2",
+                             "--keep-results"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True)
     try:
@@ -207,15 +211,24 @@ def test_ctrl_c_on_a_dask_run_is_one_line(tmp_path):
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.monotonic() < deadline, "no summary rows appeared"
             time.sleep(0.05)
-        os.killpg(proc.pid, signal.SIGINT)
+        if how == "ctrl-c":
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            os.kill(proc.pid, signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     err = err.decode()
-    assert proc.returncode == 130, err
-    assert "Traceback" not in err and err.strip().splitlines()[-1] == "probcal: interrupted"
+    code, last = (130, "interrupted") if how == "ctrl-c" else (143, "terminated")
+    assert proc.returncode == code, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == f"probcal: {last}"
+    rerun = subprocess.run([*PROBCAL, "batch", "simulate", "--arm", "sarcos5", "--seeds",
+                            "0:25", "--poses", "60", "--out", str(out), "--workers", "0",
+                            "--keep-results", "--quiet"], cwd=ROOT, capture_output=True)
+    assert rerun.returncode == 0, rerun.stderr.decode()
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]   # leftovers cleaned up
 
 
 # --- batch simulate -------------------------------------------------------------------------
@@ -506,3 +519,19 @@ def test_an_absolute_prior_is_recorded_in_fit_yaml_and_the_summary(tmp_path):
     assert fit["dh_prior"] == {"length": pytest.approx(5e-4), "angle": pytest.approx(0.2),
                                "length_unit": "m", "angle_unit": "deg"}
     assert "model" not in fit or fit["model"]["name"] == "full"
+
+
+def test_docs_list_the_summary_columns():
+    """docs/batch.md's table names every batch calibrate column, in order; the simulate
+    summary is the calibrate one with seed for dataset and without source, model and
+    deflection, as the page says."""
+    import re
+    from pathlib import Path
+    from probcal.batch import SIMULATE_BASE_COLUMNS
+    text = (Path(__file__).parents[1] / "docs" / "batch.md").read_text()
+    table = text.split("`batch calibrate` columns:")[1].split("A summary written before")[0]
+    documented = [n for row in re.findall(r"^\| (`[^|]+`) \|", table, re.M)
+                  for n in re.findall(r"`([a-z_0-9]+)`", row)]
+    assert documented == CALIBRATE_COLUMNS
+    assert SIMULATE_BASE_COLUMNS == ["seed"] + [c for c in CALIBRATE_COLUMNS[1:]
+                                               if c not in ("source", "model", "deflection")]

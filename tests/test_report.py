@@ -41,7 +41,21 @@ def puma_mm(tmp_path_factory):
         "--profile", "ideal", "--seed", "5", "--poses", "40", "--units", "mm,deg")
 
 
-@pytest.mark.parametrize("case", ["sarcos", "puma_mm"])
+@pytest.fixture(scope="module")
+def puma_flange(tmp_path_factory):
+    """puma560 open loop, two markers, fitted as the TIAGo user path's kind of fit: the
+    flange rung (warm-started from the full model) with another joint sigma than
+    sensors.yaml's (both once made the report's 'before' disagree with fit.yaml's)."""
+    root = tmp_path_factory.mktemp("flange")
+    data, result = root / "D", root / "R"
+    assert main(["simulate", "--arm", "puma560", "--methods", "open-loop", "--seed", "6",
+                 "--poses", "40", "--markers", "2", "--out", str(data)]) == 0
+    assert main(["calibrate", str(data), "--out", str(result), "--quiet", "--model",
+                 "flange", "--joint-sigma", "0.5mrad"]) == 0
+    return data, result
+
+
+@pytest.mark.parametrize("case", ["sarcos", "puma_mm", "puma_flange"])
 def test_before_and_after_reproduce_fit_yaml(case, request):
     D, R = request.getfixturevalue(case)
     data = collect(R, D)

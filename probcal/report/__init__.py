@@ -183,6 +183,9 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
     from probcal.solve import residual_table
 
     arm = res["arm"]
+    if fit.get("joint_sigma") is not None:         # the joint noise the fit was made with
+        from probcal.selection import with_joint_sigma
+        dataset = with_joint_sigma(dataset, float(fit["joint_sigma"]) * arm.units.angle_scale)
     meas = measurements(dataset, methods or None)
     init = initial_values(dataset, meas)
     if fit.get("noise_scale"):                  # the fused solve rescaled a method's noise
@@ -291,8 +294,8 @@ def collect(result_dir, dataset_dir=None, progress: Progress = None) -> ReportDa
         data.notes.append("The recomputed chi-square before calibration differs from "
                           "fit.yaml's for " + ", ".join(
                               f"{m} ({chi2[m]:.6g} vs {want[m]:.6g})" for m in off)
-                          + "; the result may have been made with other settings "
-                            "(e.g. a robust kernel width).")
+                          + "; the result may have been made with other data or "
+                            "settings than these.")
     if dataset.truth_arm is not None:
         data.truth = _truth(dataset, params, cov, units)
     return data
