@@ -29,8 +29,9 @@ import numpy as np
 from probcal.factors.circle import AxisTie, make_axis_factor, make_circle_factor
 from probcal.factors.common import ParamLayout
 from probcal.factors.pose_tracker import PointGroupBatch, make_group_factor, make_pose_factor
-from probcal.factors.wrench import (make_span_factor, make_wrench_factor, span_batches,
-                                    wrench_whitener)
+from probcal.factors.wrench import (make_span_factor, make_span_profile_factor,
+                                    make_wrench_factor, make_wrench_profile_factor,
+                                    span_batches, wrench_whitener)
 from probcal.model import kinematics as kin
 from probcal.model.arm import Arm
 
@@ -123,6 +124,8 @@ class FactorInfo:
     ids: list                 # measurement ids (pose ids, point index, trial)
     latent: int = 0           # dims per measurement of its own latent variables (JMM lam,
                               # or the true wrenches whose prior this factor is)
+    profiled: bool = False    # those latents are solved inside the factor (variable
+                              # projection), not graph variables; they still take dof
 
 
 @dataclass
@@ -295,45 +298,66 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
             graph.add(gtsam.PriorFactorVector(
                 ok, w0, gtsam.noiseModel.Diagonal.Sigmas(PRELOAD_PRIOR * sig6)))
             base = replace(batch, robust=robust, robust_k=kval(arm.n + 6))
-            for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
-                rows = slice(start, start + WRENCH_CHUNK)
-                part = replace(base, tau=batch.tau[rows], wrench=batch.wrench[rows])
-                lk = S("w", ci)
-                values.insert(lk, lam0[rows].reshape(-1).copy())
-                dims[lk] = lam0[rows].size
-                nuisance.append((lk, f"wrenches.{ci}.lambda", "vector"))
+            if robust is None:
+                # every trial in one factor, its lam_i profiled out (variable projection):
+                # the same optimum and marginals as lam variables, without K / 8 factors
+                # and variables (GTSAM hands each Python factor a copy of all the
+                # values: the cost grew as K^2)
                 factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(),
-                                          arm.n + 6, list(range(start, start + len(part.tau))),
-                                          latent=arm.n))
-                graph.add(make_span_factor(layout, part, dh_keys, sensor_key, gk, qk, ok, lk,
-                                           q_const=q0))
+                                          arm.n + 6, list(range(len(batch.tau))),
+                                          latent=arm.n, profiled=True))
+                graph.add(make_span_profile_factor(layout, base, dh_keys, sensor_key, gk, qk,
+                                                   ok, q_const=q0))
+            else:                   # a robust kernel: lam_i as variables, 8 trials a factor
+                for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
+                    rows = slice(start, start + WRENCH_CHUNK)
+                    part = replace(base, tau=batch.tau[rows], wrench=batch.wrench[rows])
+                    lk = S("w", ci)
+                    values.insert(lk, lam0[rows].reshape(-1).copy())
+                    dims[lk] = lam0[rows].size
+                    nuisance.append((lk, f"wrenches.{ci}.lambda", "vector"))
+                    ids = list(range(start, start + len(part.tau)))
+                    factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(),
+                                              arm.n + 6, ids, latent=arm.n))
+                    graph.add(make_span_factor(layout, part, dh_keys, sensor_key, gk, qk, ok,
+                                               lk, q_const=q0))
         elif meas.latent_wrenches:
-            # errors in variables: each trial's true wrench is a variable with a prior at
-            # the measured one, so only the torque noise whitens the static-wrench factors.
-            # Trials go in chunks, each with its own wrench variable, so that elimination
-            # stays sparse (one dense variable of 6 K would cost O(K^3)).
+            # errors in variables: each trial's true wrench has a prior at the measured
+            # one, so only the torque noise whitens the static-wrench rows. With a robust
+            # kernel the true wrenches are variables, in chunks of trials each with its
+            # own (one dense variable of 6 K would cost O(K^3) to eliminate).
             sig6 = batch.wrench_sigma
             base = replace(batch, robust=robust, robust_k=kval(arm.n),
                            whitener=np.eye(arm.n) / batch.torque_sigma)
-            for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
-                rows = slice(start, start + WRENCH_CHUNK)
-                part = replace(base, tau=batch.tau[rows], wrench=batch.wrench[rows])
-                wk = S("w", ci)
-                measured = part.wrench.reshape(-1)
-                values.insert(wk, measured.copy())
-                dims[wk] = measured.size
-                nuisance.append((wk, f"wrenches.{ci}.true", "vector"))
-                ids = list(range(start, start + len(part.tau)))
-                # the measured wrenches are measurements too: their rows count in the
-                # method's chi-square, and the true wrenches' 6 dims per trial in its dof
-                factors.append(FactorInfo("jmm", "wrenches", "wrench-measured", graph.size(),
-                                          6, ids, latent=6))
-                graph.add(gtsam.PriorFactorVector(
-                    wk, measured, gtsam.noiseModel.Diagonal.Sigmas(np.tile(sig6, len(part.tau)))))
-                factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(), arm.n,
-                                          ids))
-                graph.add(make_wrench_factor(layout, part, dh_keys, sensor_key, gk, qk,
-                                             q_const=q0, wrench_key=wk))
+            if robust is None:
+                # every trial in one factor, its true wrench profiled out (as lam above):
+                # per trial its n torque rows, then its 6 measured-wrench rows
+                factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(),
+                                          arm.n + 6, list(range(len(batch.tau))), latent=6,
+                                          profiled=True))
+                graph.add(make_wrench_profile_factor(layout, base, dh_keys, sensor_key, gk,
+                                                     qk, q_const=q0))
+            else:                   # a robust kernel: true wrenches as variables, 8 a factor
+                for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
+                    rows = slice(start, start + WRENCH_CHUNK)
+                    part = replace(base, tau=batch.tau[rows], wrench=batch.wrench[rows])
+                    wk = S("w", ci)
+                    measured = part.wrench.reshape(-1)
+                    values.insert(wk, measured.copy())
+                    dims[wk] = measured.size
+                    nuisance.append((wk, f"wrenches.{ci}.true", "vector"))
+                    ids = list(range(start, start + len(part.tau)))
+                    # the measured wrenches are measurements too: their rows count in the
+                    # method's chi-square, and the true wrenches' 6 dims per trial in its dof
+                    factors.append(FactorInfo("jmm", "wrenches", "wrench-measured",
+                                              graph.size(), 6, ids, latent=6))
+                    sigmas = np.tile(sig6, len(part.tau))
+                    graph.add(gtsam.PriorFactorVector(
+                        wk, measured, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+                    factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(), arm.n,
+                                              ids))
+                    graph.add(make_wrench_factor(layout, part, dh_keys, sensor_key, gk, qk,
+                                                 q_const=q0, wrench_key=wk))
         else:
             batch = replace(batch, robust=robust, robust_k=kval(arm.n),
                             whitener=wrench_whitener(init.arm, batch, q0, init.sensor2base))

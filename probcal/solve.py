@@ -307,7 +307,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     chi2_after, residuals = residual_table(problem, values)
     # degrees of freedom: every residual row (measurements, the measured wrenches of JMM's
     # true ones among them; joint-reading priors, the effective gauge rows, DH priors)
-    # minus every estimated tangent dimension
+    # minus every estimated tangent dimension, the profiled latents' included
     m = len(residuals)
     reading_prior_rows = sum(problem.dims[k] for k, label, _ in problem.nuisance_keys
                              if label.endswith(".q"))
@@ -316,7 +316,10 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     gauge_rows += sum(meas.arm.n for _, label, _ in problem.nuisance_keys
                       if label == "wrenches.preload")
     dh_prior_rows = int(ident.free.sum()) if dh_prior_sigma is not None else 0
-    dof = m + reading_prior_rows + gauge_rows + dh_prior_rows - sum(problem.dims.values())
+    # latents solved inside their factor (JMM lam, variable projection) are estimated too
+    profiled = sum(info.latent * len(info.ids) for info in problem.factors if info.profiled)
+    dof = (m + reading_prior_rows + gauge_rows + dh_prior_rows - sum(problem.dims.values())
+           - profiled)
     chi2_total = float(optimizer.error() * 2.0)
     rms_before = position_rms(meas, init.arm, init.trackers, init.markers,
                               deflection=meas.deflection)

@@ -27,7 +27,8 @@ thin products of the identifiability analysis slows down many times under conten
     python scripts/bench_calibrate.py [--sizes 250,2000,20000] [--repeats 3]
                                       [--naive-max 2000] [--seed 0] [--joint-sigma 0]
 
-Exit status 0, or 1 when the estimates disagree (more than 0.05 std).
+Exit status 0, or 1 when the estimates disagree (more than 0.05 std) or time or memory
+is not linear (benchtools.growth_text: every size, and the last step alone).
 """
 from __future__ import annotations
 
@@ -48,12 +49,11 @@ from probcal.factors.pose_tracker import pose_residuals
 from probcal.problem import initial_values, measurements
 from probcal.simulate import simulate
 from probcal.spatial import matrix_to_rpy
-from benchtools import peak_memory
+from benchtools import growth_text, peak_memory
 
 DEFAULT_SIZES = (250, 2000, 20000)
 TARGET = 1.5          # the issue's bound on probcal / scipy
 AGREE = 0.05          # max |difference| / std for the estimates to agree
-LINEAR_EXPONENT = 1.15
 S = gtsam.symbol
 
 
@@ -198,19 +198,6 @@ def timed(fn):
     return time.perf_counter() - t0, time.process_time() - c0, out
 
 
-def exponent(sizes, values) -> float:
-    """b of the least-squares fit values ~ N^b (log-log)."""
-    if len(sizes) < 2:
-        return float("nan")
-    return float(np.polyfit(np.log(sizes), np.log(values), 1)[0])
-
-
-def verdict(b: float) -> str:
-    if not np.isfinite(b):
-        return "undetermined (one size)"
-    return "linear" if b <= LINEAR_EXPONENT else "NOT linear"
-
-
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)),
@@ -343,12 +330,12 @@ def main(argv=None) -> int:
         print(f"{n:>7} {min(p.wall):>9.3f} {min(p.cpu):>8.3f} {1e6 * min(p.cpu) / n:>11.1f} "
               f"{mp / 2**20:>11.2f} {mp / n / 1e3:>12.2f} {ms / n / 1e3:>18.2f}")
     sizes = [row[0] for row in summary]
-    bw = exponent(sizes, [min(row[1].wall) for row in summary])
-    bc = exponent(sizes, [min(row[1].cpu) for row in summary])
-    bm = exponent(sizes, [row[4] for row in summary])
-    print(f"time/N:   {verdict(bc)} (cpu ~ N^{bc:.2f}; wall ~ N^{bw:.2f})")
-    print(f"memory/N: {verdict(bm)} (peak ~ N^{bm:.2f})")
-    return status
+    cpu_text, cpu_ok = growth_text(sizes, [min(row[1].cpu) for row in summary])
+    wall_text, _ = growth_text(sizes, [min(row[1].wall) for row in summary])
+    mem_text, mem_ok = growth_text(sizes, [row[4] for row in summary])
+    print(f"time/N:   cpu {cpu_text}; wall {wall_text}")
+    print(f"memory/N: {mem_text}")
+    return status if cpu_ok and mem_ok else 1
 
 
 if __name__ == "__main__":

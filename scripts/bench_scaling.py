@@ -18,11 +18,15 @@ is not counted). Cases (N: rows of the measurement tables):
   weight, calibrated with ``deflection=["j2", "j3"]`` (docs/deflection.md).
 
 Printed per case and size: N, CPU and wall seconds, CPU per measurement, peak memory and
-peak per measurement, iterations, and ``result.fit['seconds']`` phases; then the fitted
-exponents ``b`` of ``cpu ~ N^b`` and ``peak ~ N^b`` and a verdict: 'linear' when
-``b <= 1.15`` (as bench_calibrate.py). Found by this measurement and fixed: a full SVD in
-the circle fit (its points x points U; 3.2 GB at 20000 points) and a JMM gauge prior so
-loose that GTSAM's marginals failed and the dense fallback grew as K^3.
+peak per measurement, iterations, and ``result.fit['seconds']`` phases; then the
+exponents ``b`` of ``cpu ~ N^b`` and ``peak ~ N^b``, fitted over every size and over the
+last step alone, and a verdict: 'linear' when both are at most 1.15
+(benchtools.growth_text, as bench_calibrate.py; the fit over every size alone hid a JMM
+tail of N^1.2-1.5). Found by this measurement and fixed: a full SVD in the circle fit
+(its points x points U; 3.2 GB at 20000 points), a JMM gauge prior so loose that GTSAM's
+marginals failed and the dense fallback grew as K^3, and a JMM factor and variable per
+8 trials (GTSAM copies every value into each Python factor call: K^2). Peak memory is
+tracemalloc's (Python and numpy; GTSAM's C++ memory is not counted).
 
     python scripts/bench_scaling.py [--cases cpa,jmm5,jmm7,fused,deflection] [--scales 1,2,4,8]
                                     [--repeats 2] [--seed 0]
@@ -35,14 +39,12 @@ import argparse
 import sys
 import time
 
-import numpy as np
 
 from probcal.arms import builtin_arm
 from probcal.calibration import calibrate
 from probcal.simulate import simulate
-from benchtools import peak_memory
+from benchtools import growth_text, peak_memory
 
-LINEAR_EXPONENT = 1.15
 ALL = ["open-loop", "cpa", "jmm"]
 DEFLECTION = (("j2", 0.02, 0.002), ("j3", -0.012, 0.0015))
 CASES = {  # name: (arm, methods, simulate options at scale k[, calibrate options])
@@ -59,10 +61,6 @@ CASES = {  # name: (arm, methods, simulate options at scale k[, calibrate option
 
 def measurements(ds) -> int:
     return sum(len(t) for t in (ds.poses, ds.circles, ds.wrenches) if t is not None)
-
-
-def exponent(n, values) -> float:
-    return float(np.polyfit(np.log(n), np.log(values), 1)[0])
 
 
 def run_case(name: str, scales, repeats: int, seed: int) -> bool:
@@ -92,11 +90,9 @@ def run_case(name: str, scales, repeats: int, seed: int) -> bool:
         sizes.append(n)
         cpus.append(min(cpu))
         peaks.append(peak)
-    b_cpu, b_mem = exponent(sizes, cpus), exponent(sizes, peaks)
-    verdict = lambda b: "linear" if b <= LINEAR_EXPONENT else "NOT linear"   # noqa: E731
-    print(f"  exponents: cpu N^{b_cpu:.2f} ({verdict(b_cpu)}), peak memory N^{b_mem:.2f} "
-          f"({verdict(b_mem)})\n")
-    return b_cpu <= LINEAR_EXPONENT and b_mem <= LINEAR_EXPONENT
+    (cpu_text, cpu_ok), (mem_text, mem_ok) = growth_text(sizes, cpus), growth_text(sizes, peaks)
+    print(f"  cpu: {cpu_text}; peak memory: {mem_text}\n")
+    return cpu_ok and mem_ok
 
 
 def _int_list(text: str) -> list[int]:

@@ -17,8 +17,10 @@ def run(*args):
 
 def test_bench_calibrate_tiny():
     r = run("--sizes", "40,80", "--repeats", "1", "--naive-max", "40")
-    assert r.returncode == 0, r.stdout + r.stderr
     out = r.stdout
+    # 1 only for a growth verdict (two tiny sizes: timing noise may exceed N^1.15);
+    # the estimates' agreement is asserted below
+    assert r.returncode == 0 or (r.returncode == 1 and "NOT linear" in out), out + r.stderr
     assert re.findall(r"^N=(\d+) ", out, re.M) == ["40", "80"], out
     for method in ("probcal", "scipy"):
         assert len(re.findall(rf"^  {method} +{NUM} s  \[{NUM}-{NUM}\]  cpu {NUM} s", out,
@@ -47,9 +49,9 @@ def test_bench_calibrate_tiny():
         assert float(total) > 0
     rows = re.findall(rf"^ +(40|80) +{NUM} +{NUM} +{NUM} +{NUM} +{NUM} +{NUM}$", out, re.M)
     assert rows == ["40", "80"], out
-    assert re.search(rf"^time/N: +(linear|NOT linear) \(cpu ~ N\^-?{NUM}; wall ~ N\^-?{NUM}\)$",
-                     out, re.M), out
-    assert re.search(rf"^memory/N: +(linear|NOT linear) \(peak ~ N\^-?{NUM}\)$", out, re.M), out
+    growth = rf"(linear|NOT linear) \(N\^-?{NUM} overall, N\^-?{NUM} the last step\)"
+    assert re.search(rf"^time/N: +cpu {growth}; wall {growth}$", out, re.M), out
+    assert re.search(rf"^memory/N: +{growth}$", out, re.M), out
 
 
 def test_bench_calibrate_rejects_bad_sizes():

@@ -48,9 +48,9 @@ def test_bench_scaling_tiny():
     rows = re.findall(r"^ +(\d+) +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+  ", out,
                       re.M)
     assert rows == ["100", "200"], out
-    m = re.search(r"exponents: cpu N\^(-?\d+\.\d+) \((?:NOT )?linear\), peak memory "
-                  r"N\^(-?\d+\.\d+) \(linear\)", out)
-    assert m, out
+    growth = r"\(N\^-?\d+\.\d+ overall, N\^-?\d+\.\d+ the last step\)"
+    assert re.search(rf"^  cpu: (?:NOT )?linear {growth}; peak memory: linear {growth}$", out,
+                     re.M), out
 
 
 def test_deflection_consistency_tiny():

@@ -2,6 +2,7 @@
 the GTSAM factor without ``c``, and what it buys against the classic pseudoinverse."""
 import gtsam
 import numpy as np
+import pytest
 
 from probcal.arms import builtin_arm
 from probcal.factors.common import ParamLayout
@@ -224,3 +225,68 @@ def test_five_dof_covariance_comes_from_gtsam_marginals(monkeypatch):
                                  jmm_repeats=repeats))
         assert 0.001 < res.fit["p_value"] < 0.999
     assert failures == []
+
+
+def test_profiled_lam_has_the_exact_gradient_and_the_schur_complement():
+    """Variable projection of the trials' lam: the projected Jacobian's J^T r is the
+    gradient of the profiled cost (central differences), and J^T J is the Schur
+    complement of the lam block of the full Gauss-Newton matrix (lam as variables)."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_factors import num_params, num_vec, random_arm, random_pose
+    from probcal.factors.wrench import span_profile_residuals, span_residuals
+    rng = np.random.default_rng(32)
+    arm = random_arm(rng, 5)
+    q0, S, c = rng.normal(size=arm.n), random_pose(rng), rng.normal(size=arm.n)
+    K, w0 = 4, rng.normal(size=6)
+    b = WrenchBatch(rng.normal(size=(K, arm.n)), rng.normal(size=(K, 6)), 0.1, 0.5, 0.05)
+    r, (Jp, Js, Jc, Jq, Jw0) = span_profile_residuals(arm, b, q0, S, c, w0)
+
+    def cost(a=arm, cc=c, w=w0):
+        return 0.5 * np.sum(span_profile_residuals(a, b, q0, S, cc, w, False) ** 2)
+    np.testing.assert_allclose(Jp.T @ r, num_params(lambda a: np.atleast_1d(cost(a=a)),
+                                                    arm)[0], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(Jc.T @ r, num_vec(lambda x: np.atleast_1d(cost(cc=x)), c)[0],
+                               rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(Jw0.T @ r, num_vec(lambda x: np.atleast_1d(cost(w=x)), w0)[0],
+                               rtol=1e-6, atol=1e-7)
+    # the full factor at the optimal lam: same residual, and the Schur complement
+    A = np.hstack([Jp, Jc, Jw0])
+    lam = np.linalg.lstsq(
+        np.asarray(span_residuals(arm, b, q0, S, c, w0, np.zeros((K, arm.n)))[1][5]),
+        -span_residuals(arm, b, q0, S, c, w0, np.zeros((K, arm.n)), False), rcond=None)[0]
+    r_full, blocks = span_residuals(arm, b, q0, S, c, w0, lam.reshape(K, -1))
+    np.testing.assert_allclose(r_full, r, atol=1e-10)
+    B, L = np.hstack([blocks[0], blocks[2], blocks[4]]), blocks[5]
+    schur = B.T @ B - B.T @ L @ np.linalg.solve(L.T @ L, L.T @ B)
+    np.testing.assert_allclose(A.T @ A, schur, rtol=1e-8, atol=1e-8 * np.abs(schur).max())
+
+
+@pytest.mark.parametrize("name", ["sarcos5", "puma560"])
+def test_jmm_is_one_factor_and_the_same_fit_as_latent_variables(name):
+    """All trials in one factor, their lam (5 joints) or true wrenches (6) profiled out:
+    the graph no longer grows by a factor and a variable per 8 trials (whose Python
+    callbacks each copied every value: K^2), and the fit has the estimates, standard
+    deviations, chi-square and dof of the latents as variables (taken with a Huber kernel
+    too wide to act)."""
+    from probcal.calibration import calibrate
+    from probcal.graph import build
+    from probcal.problem import initial_values, measurements
+    from probcal.simulate import simulate
+    sizes = []
+    for repeats in (4, 16):
+        ds = simulate(builtin_arm(name), ["jmm"], "ideal", 4, jmm_repeats=repeats)
+        meas = measurements(ds)
+        sizes.append(build(meas, initial_values(ds, meas),
+                           np.ones(ds.arm.n_params, dtype=bool)).graph.size())
+    assert sizes[0] == sizes[1]
+    profiled = calibrate(ds)
+    variables = calibrate(ds, robust="huber", robust_k=1e9)
+    a = profiled.parameters.set_index("name")
+    b = variables.parameters.set_index("name")
+    est = b["std"].notna()
+    assert (((a.estimate - b.estimate)[est] / b["std"][est]).abs() < 1e-5).all()
+    np.testing.assert_allclose(a["std"][est], b["std"][est], rtol=1e-6)
+    assert profiled.fit["dof"] == variables.fit["dof"]
+    assert profiled.fit["chi2"] == pytest.approx(variables.fit["chi2"], rel=1e-7)

@@ -17,7 +17,7 @@ frame ``sensor2base`` (Pose3), ``c`` (vector n), the clamped readings q0 (vector
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -62,9 +62,10 @@ def _bracket(om_a, v_a, om_b, v_b):
 
 
 def wrench_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True,
-                     wrench=None):
+                     wrench=None, wrench_jacobian=True):
     """Whitened residual (K n,); Jacobians (K n, 4n) params, (K n, 6) sensor, (K n, n) c,
-    (K n, n) q0, and with ``wrench`` (the trials' true wrenches (K, 6), variables) also
+    (K n, n) q0, and with ``wrench`` (the trials' true wrenches (K, 6), variables) and
+    ``wrench_jacobian`` (block diagonal: memory K^2) also
     (K n, 6 K) for them."""
     q0 = np.asarray(q0, dtype=float)
     w_used = batch.wrench if wrench is None else np.asarray(wrench, dtype=float).reshape(-1, 6)
@@ -106,7 +107,7 @@ def wrench_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True
     d_sen[:, :, 3:] = -np.einsum("js,tsk->tjk", om, dm0_dv)
     d_c = -np.broadcast_to(np.eye(n), (K, n, n))
     out = [robust.apply(W[None] @ d).reshape(K * n, -1) for d in (d_par, d_sen, d_c, d_q)]
-    if wrench is not None:
+    if wrench is not None and wrench_jacobian:
         JF = kin.geometric_jacobian(arm, q0[None, :], sensor2base)[0]     # (6, n)
         blocks = robust.apply(np.broadcast_to(-W @ JF.T, (K, n, 6)))      # (K, n, 6)
         J_w = np.zeros((K * n, 6 * K))
@@ -194,14 +195,112 @@ def make_wrench_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_
 
 
 # --------------------------------------------------------------------------------------
+# Variable projection: each trial's own latent variables (its true wrench; for n < 6 its
+# lam) enter its residual linearly, r_i = b_i + A x_i with one A for every trial (one
+# clamped configuration). The factor solves for x_i itself: the residual is P b_i with
+# P = I - A A^+, the Jacobians P times those at fixed x_i. Their gradient is the cost's
+# exactly and the Gauss-Newton matrix the Schur complement of the x block, so optimum and
+# marginals are those with x as graph variables, without K variables and factors.
+
+def _projector(A: np.ndarray) -> np.ndarray:
+    """``I - A A^+`` for a full-column-rank A."""
+    Q, _ = np.linalg.qr(A)
+    return np.eye(A.shape[0]) - Q @ Q.T
+
+
+def wrench_profile_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True):
+    """Errors in variables with the trials' true wrenches profiled out: per trial
+    ``[(tau_i - c - J_F^T w_i) / sigma_tau (n); (w_i - w_meas_i) / sigma_w (6)]`` at the
+    best ``w_i`` (see above), K (n + 6) in all. Blocks: params, sensor, c, q0. No robust
+    kernel (its minimum over w_i is not linear)."""
+    if batch.robust is not None:
+        raise ValueError("wrench_profile_residuals: no robust kernel")
+    q0 = np.asarray(q0, dtype=float)
+    n, K = arm.n, len(batch.tau)
+    J = kin.geometric_jacobian(arm, q0[None, :], sensor2base)[0]            # (6, n)
+    sw = batch.wrench_sigma
+    A = np.concatenate([-J.T / batch.torque_sigma, np.diag(1.0 / sw)], axis=0)
+    b = np.concatenate([(batch.tau - c[None, :]) / batch.torque_sigma, -batch.wrench / sw],
+                       axis=1)                                             # (K, n + 6)
+    P = _projector(A)
+    r = (b @ P).reshape(-1)
+    if not jacobians:
+        return r
+    w = -np.linalg.lstsq(A, b.T, rcond=None)[0].T                           # (K, 6)
+    torques = replace(batch, whitener=np.eye(n) / batch.torque_sigma)
+    _, blocks = wrench_residuals(arm, torques, q0, sensor2base, c, wrench=w,
+                                 wrench_jacobian=False)
+
+    def projected(B):            # torque rows (K n, p); the measured wrenches' rows are 0
+        B = B.reshape(K, n, -1)
+        return (P @ np.concatenate([B, np.zeros((K, 6, B.shape[2]))], axis=1)).reshape(
+            K * (n + 6), -1)
+    return r, [projected(B) for B in blocks]
+
+
+def make_wrench_profile_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key,
+                               c_key, q_key, q_const=None):
+    """A CustomFactor over :func:`wrench_profile_residuals`, all trials in one."""
+    return _jmm_factor(layout, batch, dh_keys, sensor_key, c_key, q_key, [], q_const,
+                       lambda cur, q0, S, c, _, jac: wrench_profile_residuals(
+                           cur, batch, q0, S, c, jacobians=jac))
+
+
+def _jmm_keys(layout: ParamLayout, dh_keys, sensor_key, c_key, q_key, extra):
+    """(joints, their free columns, keys, tangent dims) of a JMM factor: the DH keys of
+    links 1..n-1 (the last link moves no axis), the sensor, c, the clamp readings unless
+    ``q_key`` is None, then ``extra`` ((key, dim) pairs)."""
+    arm = layout.arm
+    joints = [j for j in range(arm.n - 1) if dh_keys[j] is not None]
+    cols = [layout.free_columns(j) for j in joints]
+    keys = [dh_keys[j] for j in joints] + [sensor_key, c_key]
+    dims = [len(cc) for cc in cols] + [6, arm.n]
+    if q_key is not None:
+        keys.append(q_key)
+        dims.append(arm.n)
+    keys += [k for k, _ in extra]
+    dims += [d for _, d in extra]
+    return joints, cols, keys, dims
+
+
+def _jmm_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key, c_key, q_key,
+                extra, q_const, residuals):
+    """A CustomFactor of K (n + 6) rows over a JMM residual ``residuals(arm, q0, S, c, xs,
+    jacobians)`` with blocks params, sensor, c, q0, then one per ``extra`` (key, dim)
+    variable (``xs``: their values). ``q_key`` None: exact readings ``q_const``."""
+    arm = layout.arm
+    joints, cols, keys, dims = _jmm_keys(layout, dh_keys, sensor_key, c_key, q_key, extra)
+    m = len(batch.tau) * (arm.n + 6)
+
+    def error(this, values, H):
+        cur = layout.arm_at(values, dh_keys, joints)
+        S = values.atPose3(sensor_key).matrix()
+        c = values.atVector(c_key)
+        q0 = q_const if q_key is None else values.atVector(q_key)
+        xs = [values.atVector(k) for k, _ in extra]
+        if H is None:
+            return residuals(cur, q0, S, c, xs, False)
+        r, (J_par, J_sen, J_c, J_q, *J_x) = residuals(cur, q0, S, c, xs, True)
+        blocks = [J_par[:, cc] for cc in cols] + [J_sen, J_c]
+        if q_key is not None:
+            blocks.append(J_q)
+        set_jacobians(H, blocks + J_x, m, dims)
+        return r
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)
+
+
+# --------------------------------------------------------------------------------------
 # n < 6: the trials' true wrenches constrained to the seed's model, w_i = w0 + J_F lam_i.
 
-def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobians=True):
+def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobians=True,
+                   lam_jacobian=True):
     """The 5-DOF JMM model with the trials' true wrenches ``w_i = w0 + J_F lam_i`` (a
     constant preload w0 (6,) and a wrench in the range of J_F per trial, lam (K, n)):
     residual per trial ``[(tau_i - c - J_F^T w_i) / sigma_tau (n); (w_meas_i - w_i) /
     sigma_w (6)]``, K (n + 6) in all. Jacobians: params (., 4n), sensor (., 6), c (., n),
-    q0 (., n), w0 (., 6), lam (., n K)."""
+    q0 (., n), w0 (., 6) and, unless ``lam_jacobian`` is false, lam (., n K) (block
+    diagonal: its memory grows as K^2)."""
     q0 = np.asarray(q0, dtype=float)
     lam = np.asarray(lam, dtype=float).reshape(-1, arm.n)
     n, K = arm.n, len(batch.tau)
@@ -249,45 +348,57 @@ def span_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, lam, jacobia
     d_c[:, :n] = -np.eye(n) / batch.torque_sigma
     d_w0 = np.concatenate([np.broadcast_to(-J.T / batch.torque_sigma, (K, n, 6)),
                            np.broadcast_to(-np.diag(1.0 / sw), (K, 6, 6))], axis=1)
-    per = np.concatenate([-(J.T @ J) / batch.torque_sigma, -J / sw[:, None]], axis=0)
-    d_lam = np.zeros((K, n + 6, n * K))
-    for i in range(K):
-        d_lam[i, :, n * i:n * i + n] = per
     out = [b.reshape(K * (n + 6), -1) for b in
-           (blocks[0], blocks[1], robust.apply(d_c), blocks[2], robust.apply(d_w0),
-            robust.apply(d_lam))]
+           (blocks[0], blocks[1], robust.apply(d_c), blocks[2], robust.apply(d_w0))]
+    if lam_jacobian:
+        d_lam = np.zeros((K, n + 6, n * K))
+        for i in range(K):
+            d_lam[i, :, n * i:n * i + n] = span_lam_matrix(J, batch)
+        out.append(robust.apply(d_lam).reshape(K * (n + 6), -1))
     return robust.residual.reshape(-1), out
+
+
+def span_lam_matrix(J: np.ndarray, batch: WrenchBatch) -> np.ndarray:
+    """``A = d r_i / d lam_i`` ((n + 6) x n) of :func:`span_residuals` (without a robust
+    kernel), the same for every trial: ``[-J_F^T J_F / sigma_tau; -J_F / sigma_w]``."""
+    return np.concatenate([-(J.T @ J) / batch.torque_sigma, -J / batch.wrench_sigma[:, None]],
+                          axis=0)
+
+
+def span_profile_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, jacobians=True):
+    """:func:`span_residuals` with the trials' ``lam_i`` profiled out (variable projection,
+    above; A: :func:`span_lam_matrix`). Blocks: params, sensor, c, q0, w0. No robust
+    kernel."""
+    if batch.robust is not None:
+        raise ValueError("span_profile_residuals: no robust kernel (use span_residuals)")
+    n, K = arm.n, len(batch.tau)
+    F = kin.frames(arm, np.asarray(q0, dtype=float)[None, :])
+    om, v0 = (x[0] for x in kin.joint_twists(arm, np.asarray(q0, dtype=float)[None, :], F))
+    A = span_lam_matrix(kin.twists_in_frame(om, v0, sensor2base).T, batch)
+    P = _projector(A)
+    b = span_residuals(arm, batch, q0, sensor2base, c, w0, np.zeros((K, n)),
+                       jacobians=False).reshape(K, n + 6)
+    r = (b @ P).reshape(-1)                                         # P symmetric
+    if not jacobians:
+        return r
+    lam = -np.linalg.lstsq(A, b.T, rcond=None)[0].T                 # (K, n)
+    _, blocks = span_residuals(arm, batch, q0, sensor2base, c, w0, lam, lam_jacobian=False)
+    return r, [(P @ B.reshape(K, n + 6, -1)).reshape(K * (n + 6), -1) for B in blocks]
 
 
 def make_span_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key, c_key,
                      q_key, w0_key, lam_key, q_const=None):
     """A CustomFactor over :func:`span_residuals` (``q_key`` None: exact readings)."""
-    arm = layout.arm
-    joints = [j for j in range(arm.n - 1) if dh_keys[j] is not None]
-    cols = [layout.free_columns(j) for j in joints]
-    keys = [dh_keys[j] for j in joints] + [sensor_key, c_key]
-    dims = [len(cc) for cc in cols] + [6, arm.n]
-    if q_key is not None:
-        keys.append(q_key)
-        dims.append(arm.n)
-    keys += [w0_key, lam_key]
-    dims += [6, arm.n * len(batch.tau)]
-    m = len(batch.tau) * (arm.n + 6)
+    extra = [(w0_key, 6), (lam_key, layout.arm.n * len(batch.tau))]
+    return _jmm_factor(layout, batch, dh_keys, sensor_key, c_key, q_key, extra, q_const,
+                       lambda cur, q0, S, c, xs, jac: span_residuals(
+                           cur, batch, q0, S, c, xs[0], xs[1], jacobians=jac))
 
-    def error(this, values, H):
-        cur = layout.arm_at(values, dh_keys, joints)
-        S = values.atPose3(sensor_key).matrix()
-        c = values.atVector(c_key)
-        q0 = q_const if q_key is None else values.atVector(q_key)
-        w0, lam = values.atVector(w0_key), values.atVector(lam_key)
-        if H is None:
-            return span_residuals(cur, batch, q0, S, c, w0, lam, jacobians=False)
-        r, (J_par, J_sen, J_c, J_q, J_w0, J_lam) = span_residuals(cur, batch, q0, S, c, w0, lam)
-        blocks = [J_par[:, cc] for cc in cols] + [J_sen, J_c]
-        if q_key is not None:
-            blocks.append(J_q)
-        blocks += [J_w0, J_lam]
-        set_jacobians(H, blocks, m, dims)
-        return r
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)
+def make_span_profile_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key,
+                             c_key, q_key, w0_key, q_const=None):
+    """A CustomFactor over :func:`span_profile_residuals`: all trials in one factor, no
+    lam variables (``q_key`` None: exact readings)."""
+    return _jmm_factor(layout, batch, dh_keys, sensor_key, c_key, q_key, [(w0_key, 6)],
+                       q_const, lambda cur, q0, S, c, xs, jac: span_profile_residuals(
+                           cur, batch, q0, S, c, xs[0], jacobians=jac))
