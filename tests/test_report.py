@@ -132,6 +132,27 @@ def test_correlation_from_covariance(sarcos):
     np.testing.assert_allclose(c, c.T, atol=1e-12)
 
 
+def test_strongly_correlated_pairs_are_named(sarcos):
+    """A pair with |r| >= 0.99 (on TIAGo a joint offset against the tracker's yaw, r =
+    -0.99996, whose 'significant' change is a trade between the two) is listed, strongest
+    first, in the data and on the page; none below the threshold."""
+    from probcal.report.html import _identifiability_section
+    D, R = sarcos
+    data = collect(R)
+    assert data.strong_pairs().empty              # this fit has no such pair
+    names = list(data.correlation.index)[:3]
+    c = pd.DataFrame(np.eye(3), index=names, columns=names)
+    c.iloc[0, 2] = c.iloc[2, 0] = -0.9995
+    c.iloc[0, 1] = c.iloc[1, 0] = 0.995
+    data.correlation = c
+    pairs = data.strong_pairs()
+    assert list(zip(pairs["parameter"], pairs["other"])) == [(names[0], names[2]),
+                                                              (names[0], names[1])]
+    assert data.strong_pairs(0.999)["r"].tolist() == [-0.9995]
+    html = _identifiability_section(data, [])
+    assert "Strongly correlated estimates" in html and "-0.9995" in html
+
+
 def _imgs(html: str) -> dict:
     return {m.group(1): base64.b64decode(m.group(2)) for m in re.finditer(
         r'<figure id="fig-([a-z_]+)"><img src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)}

@@ -40,6 +40,10 @@ FRAME_PREFIXES = ("tracker.", "marker.", "ft_sensor.")
 Progress = Callable[[str], None] | None
 
 
+#: |correlation| from which the report lists a pair of estimates as trading with each other
+STRONG_CORRELATION = 0.99
+
+
 @dataclass
 class ReportData:
     """What the report shows; lengths and angles in ``units`` (the result's file units).
@@ -70,6 +74,22 @@ class ReportData:
     truth: dict | None = None            # nees, dof, p_value, n, within_2sigma
     notes: list = field(default_factory=list)
     prismatic_joints: tuple = ()         # names (their ranges are lengths)
+
+    def strong_pairs(self, threshold: float = STRONG_CORRELATION) -> pd.DataFrame:
+        """Pairs of estimated parameters with ``|r| >= threshold`` (columns parameter,
+        other, r), strongest first: the data fix their combination far better than each,
+        so a large change of one (a joint offset trading with a tracker's yaw) is a trade
+        within the pair, not a correction of the arm."""
+        rows = []
+        if self.correlation is not None:
+            c = self.correlation.to_numpy(float)
+            names = list(self.correlation.index)
+            for i, j in zip(*np.triu_indices(len(names), 1)):
+                if np.isfinite(c[i, j]) and abs(c[i, j]) >= threshold:
+                    rows.append({"parameter": names[i], "other": names[j], "r": float(c[i, j])})
+        out = pd.DataFrame(rows, columns=["parameter", "other", "r"])
+        return out.reindex(out["r"].abs().sort_values(ascending=False).index).reset_index(
+            drop=True)
 
     @property
     def has_before(self) -> bool:

@@ -284,8 +284,9 @@ FIGURES = (
      "The χ² of the fit against its distribution if the stated sensor noise were right.",
      fig_chi_square),
     ("parameter_changes", "Change of each estimated DH parameter",
-     "Estimate − nominal with ±2σ bars; a bar that does not reach zero is a significant "
-     "correction.", fig_parameter_changes),
+     "Estimate − nominal with ±2σ bars, in the result's length and angle units; a bar "
+     "that does not reach zero is a significant correction, unless the parameter trades "
+     "with another (Identifiability: strongly correlated estimates).", fig_parameter_changes),
     ("residual_histograms", "Whitened residuals",
      "Histograms of whitened residuals (residual / its standard deviation) per method and "
      "measurement kind (CPA axis ties are tabulated instead). After calibration they "

@@ -396,6 +396,15 @@ def _identifiability_section(data, figures) -> str:
         out.append(f"<p>Not identifiable: {_e(names)} (fit.yaml gives no reasons).</p>")
     else:
         out.append("<p>No parameter is held.</p>")
+    pairs = data.strong_pairs()
+    if len(pairs):
+        out.append("<p>Strongly correlated estimates (|r| &ge; 0.99): the data fix each "
+                   "pair's combination far better than either, so a large change of one of "
+                   "them (in the parameter table or the figure of changes) is a trade within "
+                   "the pair, not a correction of the arm on its own.</p>")
+        out.append(_table(["parameter", "trades with", "r"],
+                          [[_e(r.parameter), _e(r.other), _num(r.r, "+.4f")]
+                           for r in pairs.itertuples()], ["name", "name", ""]))
     if "prior_dominated" in p:
         dom = p.loc[p["prior_dominated"].fillna(False).astype(bool), "name"].tolist()
         out.append("<p>Prior-dominated (the DH prior, not the data, sets more than half "
