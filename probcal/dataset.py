@@ -797,13 +797,15 @@ SPREAD_FACTOR = 10.0
 SPREAD_SHARE = 0.01
 
 
-def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file,
-                         stated: str | None = None) -> None:
+def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file, *,
+                         poses: bool, stated: str | None = None) -> None:
     """Each marker's positions (SI) lie within the arm's reach of the base: the largest
     distance from their centre is at most ``2 (sum_j hypot(a_j, |d_j| + travel_j) + |m|)``
     (travel: a prismatic joint's largest reading; m: the nominal marker offset). Beyond
-    :data:`SPREAD_FACTOR` times that, or in poses.csv within :data:`SPREAD_SHARE` of it
-    without the travel (circles may be small), the length unit is wrong."""
+    :data:`SPREAD_FACTOR` times that, or for open-loop ``poses`` within
+    :data:`SPREAD_SHARE` of it without the travel (circles may be small), the length unit
+    is wrong: a DatasetError naming ``file`` and ``stated``, what set the unit (default
+    arm.yaml's; import: its --length-unit)."""
     def reach(with_travel: bool) -> float:
         return sum(float(np.hypot(j.a, abs(j.d) + (float(np.abs(table[j.name]).max())
                                                    if j.is_prismatic and with_travel else 0.0)))
@@ -823,7 +825,7 @@ def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file,
                                      f"at most {bound / s:.4g} {unit}: positions in another "
                                      f"length unit than {stated}?")
         bound = 2.0 * (near + offset)
-        if file.name == "poses.csv" and len(rows) > 2 and spread < SPREAD_SHARE * bound:
+        if poses and len(rows) > 2 and spread < SPREAD_SHARE * bound:
             raise DatasetError(file, f"marker {marker!r} positions lie at most {spread / s:.4g} "
                                      f"{unit} from their centre over all poses, though the arm "
                                      f"and marker reach {bound / s:.4g} {unit}: positions in "
@@ -996,7 +998,7 @@ def load(path: str | Path) -> Dataset:
                 frames.markers.setdefault(str(name), np.eye(4))
     for k in ("poses", "circles"):
         if k in tables:
-            check_position_scale(tables[k], arm, frames, root / f"{k}.csv")
+            check_position_scale(tables[k], arm, frames, root / f"{k}.csv", poses=k == "poses")
     if "wrenches" in tables and frames.ft_sensor is None:
         frames.ft_sensor = np.eye(4)
 

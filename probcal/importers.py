@@ -305,8 +305,8 @@ def import_wide(csv_path, arm: Arm, out=None, *, sensors=None, frames=None,
 
     poses = read_wide(csv_path, arm, **read_kwargs)
     nominal = frames if frames is not None else ds.Frames()
-    ds.check_position_scale(poses, arm, nominal, Path(csv_path),
-                            f"--length-unit's ({read_kwargs.get('length_unit', 'm')})")
+    ds.check_position_scale(poses, arm, nominal, Path(csv_path), poses=True,
+                            stated=f"--length-unit's ({read_kwargs.get('length_unit', 'm')})")
     data = ds.Dataset(arm=arm, frames=frames if frames is not None else ds.Frames(),
                       sensors=sensors if sensors is not None else ds.default_sensors(),
                       poses=poses, circles=None, wrenches=None)
