@@ -288,9 +288,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
             # The range part of w0 trades with the mean of the lam_i (n gauge directions):
             # a prior far looser than the data holds it.
             sig6 = batch.wrench_sigma
-            JF0 = kin.geometric_jacobian(init.arm, q0[None, :], init.sensor2base)[0]
             w0 = batch.wrench.mean(axis=0)
-            lam0 = np.linalg.lstsq(JF0, (batch.wrench - w0).T, rcond=None)[0].T   # (K, n)
             ok = S("y", 0)
             values.insert(ok, w0.copy())
             dims[ok] = 6
@@ -309,6 +307,8 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
                 graph.add(make_span_profile_factor(layout, base, dh_keys, sensor_key, gk, qk,
                                                    ok, q_const=q0))
             else:                   # a robust kernel: lam_i as variables, 8 trials a factor
+                JF0 = kin.geometric_jacobian(init.arm, q0[None, :], init.sensor2base)[0]
+                lam0 = np.linalg.lstsq(JF0, (batch.wrench - w0).T, rcond=None)[0].T  # (K, n)
                 for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
                     rows = slice(start, start + WRENCH_CHUNK)
                     part = replace(base, tau=batch.tau[rows], wrench=batch.wrench[rows])
