@@ -192,10 +192,15 @@ def _deflection_at_estimate(meas, init, result, kwargs):
 
 def _wrench_span(meas, wanted: bool) -> tuple[bool, str | None]:
     """JMM with n < 6: the seed's model that the trial wrenches span only the range of
-    J_F holds unless they span more than n directions above their noise; then it is not
-    assumed (as ``--no-wrench-span``), and the returned note says why."""
-    if not wanted or meas.wrench is None or meas.arm.n >= 6:
+    J_F holds unless they span more than n directions above their noise, or the caller
+    does not want it (``--no-wrench-span``); then it is not assumed, and the returned note
+    (fit.yaml ``wrench_span``: what rebuilds the fit, e.g. the report's 'before') says
+    why."""
+    if meas.wrench is None or meas.arm.n >= 6:
         return wanted, None
+    if not wanted:
+        return False, ("not assumed (--no-wrench-span): each trial's wrench is only tied to "
+                       "its measurement")
     batch = meas.wrench[0]
     spanned = wrench_directions(batch.wrench.T, batch.wrench_sigma)
     if spanned <= meas.arm.n:

@@ -55,7 +55,20 @@ def puma_flange(tmp_path_factory):
     return data, result
 
 
-@pytest.mark.parametrize("case", ["sarcos", "puma_mm", "puma_flange"])
+@pytest.fixture(scope="module")
+def sarcos_no_span(tmp_path_factory):
+    """sarcos5 JMM calibrated with --no-wrench-span (the report rebuilt the seed's span
+    model: a mismatch note, and with --robust an error)."""
+    root = tmp_path_factory.mktemp("nospan")
+    data, result = root / "D", root / "R"
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "jmm", "--seed", "1",
+                 "--jmm-repeats", "4", "--out", str(data)]) == 0
+    assert main(["calibrate", str(data), "--out", str(result), "--quiet",
+                 "--no-wrench-span"]) == 0
+    return data, result
+
+
+@pytest.mark.parametrize("case", ["sarcos", "puma_mm", "puma_flange", "sarcos_no_span"])
 def test_before_and_after_reproduce_fit_yaml(case, request):
     D, R = request.getfixturevalue(case)
     data = collect(R, D)
@@ -70,6 +83,9 @@ def test_before_and_after_reproduce_fit_yaml(case, request):
                                    fit["chi2_measurements_after"][method], rtol=1e-8)
     # position errors and fit.yaml's RMS, both in the result's length unit
     pos = data.position_errors
+    if "open-loop" not in fit["methods"]:
+        assert pos is None
+        return
     np.testing.assert_allclose(np.sqrt(np.mean(pos["before"] ** 2)),
                                fit["position_rms_before"]["open-loop"], rtol=1e-8)
     np.testing.assert_allclose(np.sqrt(np.mean(pos["after"] ** 2)),

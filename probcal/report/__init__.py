@@ -207,6 +207,8 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
         from probcal.selection import with_joint_sigma
         dataset = with_joint_sigma(dataset, float(fit["joint_sigma"]) * arm.units.angle_scale)
     meas = measurements(dataset, methods or None)
+    if fit.get("wrench_span"):                   # the fit did not assume the seed's model
+        meas.wrench_span = False
     init = initial_values(dataset, meas)
     if fit.get("noise_scale"):                  # the fused solve rescaled a method's noise
         from probcal.reweight import scale_noise
