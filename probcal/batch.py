@@ -39,7 +39,6 @@ import io
 import json
 import math
 import os
-import re
 import sys
 import time
 from contextlib import contextmanager
@@ -288,9 +287,10 @@ def _canonical_quantities(text: str) -> str:
     """``" 0.50mrad"`` -> ``"0.5mrad"``, ``"1.0mm, 0.50deg"`` -> ``"1mm,0.5deg"``: one
     spelling of each quantity list, so that batch.yaml matches a rerun that writes the
     same values otherwise. A text that is not a quantity list is kept (parsed later)."""
+    from probcal.importers import QUANTITY
     parts = []
     for part in text.split(","):
-        m = re.fullmatch(r"\s*([-+0-9.eE]+)\s*([a-z]*)\s*", part)
+        m = QUANTITY.fullmatch(part)
         try:
             parts.append(f"{float(m.group(1)):.12g}{m.group(2)}")
         except (AttributeError, ValueError):

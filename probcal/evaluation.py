@@ -220,11 +220,8 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
                                    "for --uncertainty cv")
         k = float(info["factor"])
         out.predictive_factor = k
-    sensors = dataset.sensors
-    if model.fit.get("joint_sigma") is not None:       # the joint noise the fit was made with
-        from probcal.selection import with_joint_sigma
-        sensors = with_joint_sigma(dataset, float(model.fit["joint_sigma"])
-                                   * arm.units.angle_scale).sensors
+    from probcal.selection import with_fit_joint_sigma
+    sensors = with_fit_joint_sigma(dataset, model.fit).sensors   # the fit's joint noise
     table = prediction.predict_positions(model, dataset.poses, sensors=sensors,
                                          variance_factor=1.0 if uncertainty == "stated"
                                          else s0 * k)

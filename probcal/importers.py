@@ -92,14 +92,15 @@ def detect_marker_groups(columns, prefix: str = "p") -> list[MarkerColumns]:
 #: units a command-line quantity may carry beyond the dataset units of FORMAT.md
 QUANTITY_LENGTHS = {**LENGTH_TO_SI, "cm": 1e-2, "um": 1e-6}
 QUANTITY_ANGLES = {**ANGLE_TO_SI, "mrad": 1e-3, "urad": 1e-6}
+#: a command-line quantity: a number and an optional unit (groups: number, unit)
+QUANTITY = re.compile(r"\s*([-+0-9.eE]+)\s*([a-z]*)\s*")
 
 
 def parse_quantity(text, kind: str, default_unit: str) -> float:
     """``"0.2mm"``, ``"0.5mrad"``, ``"0.05deg"`` or a bare number (in ``default_unit``)
     -> SI float. ``kind``: 'length' or 'angle'."""
     table = QUANTITY_LENGTHS if kind == "length" else QUANTITY_ANGLES
-    s = str(text).strip()
-    m = re.fullmatch(r"([-+0-9.eE]+)\s*([a-z]*)", s)
+    m = QUANTITY.fullmatch(str(text))
     unit = (m.group(2) if m else "") or default_unit
     try:
         value = float(m.group(1)) if m else float("nan")

@@ -589,6 +589,14 @@ def with_joint_sigma(dataset: Dataset, sigma: float | None) -> Dataset:
     return replace(dataset, sensors=replace(dataset.sensors, joints=joints))
 
 
+def with_fit_joint_sigma(dataset: Dataset, fit: dict) -> Dataset:
+    """The dataset with the joint noise a fit was made with (fit.yaml ``joint_sigma``, in
+    the dataset's angle unit; unchanged without it)."""
+    sigma = fit.get("joint_sigma")
+    return dataset if sigma is None else with_joint_sigma(
+        dataset, float(sigma) * dataset.arm.units.angle_scale)
+
+
 def select_joint_sigma(dataset: Dataset, methods=None, *, rung: str = "full",
                        validation: Dataset | None = None, folds: int = 5,
                        sigmas=DEFAULT_JOINT_SIGMAS, **kwargs) -> tuple[float, dict]:

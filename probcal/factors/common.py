@@ -92,14 +92,9 @@ def _rho2_psi(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarra
 
 
 def robust_scale(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
-    """Scale s(e) for whitened measurement norms ``e`` so that ``(s e)^2 = 2 rho(e)``:
-    a measurement's whitened residual times ``s`` makes the factor's squared error the
-    robust cost ``sum 2 rho(e_i)``. Its Jacobian: :class:`RobustRows`."""
-    if kind is None:
-        return np.ones_like(e)
-    e = np.maximum(e, 1e-12)
-    rho2, _ = _rho2_psi(kind, e, k)
-    return np.sqrt(rho2) / e
+    """Scale s(e) for whitened measurement norms ``e`` so that ``(s e)^2 = 2 rho(e)``
+    (:class:`RobustRows` on one-component rows)."""
+    return RobustRows(kind, np.asarray(e, dtype=float)[:, None], k).s
 
 
 class RobustRows:
@@ -135,18 +130,6 @@ class RobustRows:
         rJ = np.einsum("nm,nmp->np", self.rw, J)                  # rw^T J per measurement
         correction = (self.c[:, None] * self.rw)[:, :, None] * rJ[:, None, :]
         return self.s[:, None, None] * J + correction
-
-
-def robust_weight(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
-    """IRLS weight w(e) = rho'(e)/e (1 inside the kernel's quadratic zone)."""
-    if kind is None:
-        return np.ones_like(e)
-    e = np.maximum(e, 1e-12)
-    if kind == "huber":
-        return np.where(e <= k, 1.0, k / e)
-    if kind == "cauchy":
-        return 1.0 / (1.0 + (e / k) ** 2)
-    raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
 
 
 class LastEvaluation:

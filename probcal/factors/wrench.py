@@ -246,13 +246,14 @@ def make_wrench_profile_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys,
                            cur, batch, q0, S, c, jacobians=jac))
 
 
-def _jmm_keys(layout: ParamLayout, dh_keys, sensor_key, c_key, q_key, extra):
-    """(joints, their free columns, keys, tangent dims) of a JMM factor: the DH keys of
-    links 1..n-1 (the last link moves no axis), the sensor, c, the clamp readings unless
-    ``q_key`` is None, then ``extra`` ((key, dim) pairs)."""
+def _jmm_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key, c_key, q_key,
+                extra, q_const, residuals):
+    """A CustomFactor of K (n + 6) rows over a JMM residual ``residuals(arm, q0, S, c, xs,
+    jacobians)`` with blocks params, sensor, c, q0, then one per ``extra`` (key, dim)
+    variable (``xs``: their values). ``q_key`` None: exact readings ``q_const``."""
     arm = layout.arm
-    joints = [j for j in range(arm.n - 1) if dh_keys[j] is not None]
-    cols = [layout.free_columns(j) for j in joints]
+    joints = [j for j in range(arm.n - 1) if dh_keys[j] is not None]   # the last link moves
+    cols = [layout.free_columns(j) for j in joints]                     # no axis
     keys = [dh_keys[j] for j in joints] + [sensor_key, c_key]
     dims = [len(cc) for cc in cols] + [6, arm.n]
     if q_key is not None:
@@ -260,16 +261,6 @@ def _jmm_keys(layout: ParamLayout, dh_keys, sensor_key, c_key, q_key, extra):
         dims.append(arm.n)
     keys += [k for k, _ in extra]
     dims += [d for _, d in extra]
-    return joints, cols, keys, dims
-
-
-def _jmm_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key, c_key, q_key,
-                extra, q_const, residuals):
-    """A CustomFactor of K (n + 6) rows over a JMM residual ``residuals(arm, q0, S, c, xs,
-    jacobians)`` with blocks params, sensor, c, q0, then one per ``extra`` (key, dim)
-    variable (``xs``: their values). ``q_key`` None: exact readings ``q_const``."""
-    arm = layout.arm
-    joints, cols, keys, dims = _jmm_keys(layout, dh_keys, sensor_key, c_key, q_key, extra)
     m = len(batch.tau) * (arm.n + 6)
 
     def error(this, values, H):
@@ -372,9 +363,8 @@ def span_profile_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, jaco
     if batch.robust is not None:
         raise ValueError("span_profile_residuals: no robust kernel (use span_residuals)")
     n, K = arm.n, len(batch.tau)
-    F = kin.frames(arm, np.asarray(q0, dtype=float)[None, :])
-    om, v0 = (x[0] for x in kin.joint_twists(arm, np.asarray(q0, dtype=float)[None, :], F))
-    A = span_lam_matrix(kin.twists_in_frame(om, v0, sensor2base).T, batch)
+    J = kin.geometric_jacobian(arm, np.asarray(q0, dtype=float)[None, :], sensor2base)[0]
+    A = span_lam_matrix(J, batch)
     P = _projector(A)
     b = span_residuals(arm, batch, q0, sensor2base, c, w0, np.zeros((K, n)),
                        jacobians=False).reshape(K, n + 6)

@@ -203,9 +203,8 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
     from probcal.solve import residual_table
 
     arm = res["arm"]
-    if fit.get("joint_sigma") is not None:         # the joint noise the fit was made with
-        from probcal.selection import with_joint_sigma
-        dataset = with_joint_sigma(dataset, float(fit["joint_sigma"]) * arm.units.angle_scale)
+    from probcal.selection import with_fit_joint_sigma
+    dataset = with_fit_joint_sigma(dataset, fit)   # the joint noise the fit was made with
     meas = measurements(dataset, methods or None)
     if fit.get("wrench_span"):                   # the fit did not assume the seed's model
         meas.wrench_span = False
