@@ -219,7 +219,7 @@ def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=Non
     ``error`` and a one-line message. NEES and psi are filled when the dataset has
     ``truth/arm.yaml``.
     """
-    from probcal.analysis.consistency import trial_scores
+    from probcal.analysis.consistency import comparable_truth, trial_scores
     from probcal.choices import calibrate_with
     from probcal.dataset import load
     from probcal.results import write_result
@@ -245,7 +245,8 @@ def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=Non
             row["deflection"] = "+".join(result.arm.joints[j].name
                                          for j in result.deflection.joints)
         if ds.truth_arm is not None:
-            scores = trial_scores(result.parameters, result.covariance, ds.truth_arm, result.arm)
+            scores = trial_scores(result.parameters, result.covariance,
+                                  comparable_truth(ds, result.deflection), result.arm)
             row.update({k: scores[k] for k in SCORE_COLUMNS})
         row["status"] = "ok"
     except Exception as e:                                   # noqa: BLE001 (a row, not a crash)
@@ -329,7 +330,7 @@ def simulate_trial(seed: int, *, arm: Arm, methods, profile: str = "ideal",
     to :func:`probcal.simulate.simulate`. ``keep``: a folder to write the result to.
     Never raises (see :func:`calibrate_dataset`).
     """
-    from probcal.analysis.consistency import trial_scores
+    from probcal.analysis.consistency import comparable_truth, trial_scores
     from probcal.calibration import calibrate
     from probcal.results import write_result
 
@@ -343,7 +344,8 @@ def simulate_trial(seed: int, *, arm: Arm, methods, profile: str = "ideal",
         if keep is not None:
             write_result(result, keep)
         row.update(_fit_fields(result))
-        row.update(trial_scores(result.parameters, result.covariance, ds.truth_arm, result.arm))
+        row.update(trial_scores(result.parameters, result.covariance,
+                                comparable_truth(ds, result.deflection), result.arm))
         row["status"] = "ok"
     except Exception as e:                                   # noqa: BLE001
         row.update(status="error", error=_message(e))

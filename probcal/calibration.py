@@ -125,8 +125,9 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
 
 def starting_deflection(dataset, meas, init, joints: tuple, gravity=None):
     """(Deflection of the joint indices ``joints`` with the load at the starting markers'
-    centroid, its regressor D over the open-loop poses at the starting arm); a
-    CalibrationError when the measurements have no open-loop poses."""
+    centroid and its reference at the open-loop poses' means, its regressor D over those
+    poses at the starting arm); a CalibrationError when the measurements have no open-loop
+    poses."""
     if not meas.pose_batches:
         raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
                                              "open-loop poses: it needs the open-loop method"
@@ -135,8 +136,16 @@ def starting_deflection(dataset, meas, init, joints: tuple, gravity=None):
     points = [init.markers[m][:3, 3] for _, m, _, _ in meas.pose_batches]
     model = Deflection(joints=joints, load_point=np.mean(points, axis=0),
                        gravity=DOWN if gravity is None else gravity)
-    q = np.vstack([b.q for _, _, b, _ in meas.pose_batches])
+    q = pose_readings(meas)
+    model = model.centred(init.arm, q)
     return model, model.regressor(init.arm, q)
+
+
+def pose_readings(meas) -> np.ndarray:
+    """(N, n) the joint readings of the open-loop poses, batch after batch (a posture seen
+    by several markers once per marker: the deflection's reference weighs each posture
+    by its number of rows, as the fit does)."""
+    return np.vstack([b.q for _, _, b, _ in meas.pose_batches])
 
 
 def _deflection_model(dataset, meas, init, joints, gravity, start):
@@ -175,6 +184,7 @@ def _deflection_at_estimate(meas, init, result, kwargs):
         model = result.deflection
         if np.linalg.norm(load - model.load_point) < DEFLECTION_LOAD_TOL and result is not first:
             break
+        # the reference stays the start's: the estimate's offsets are relative to it
         meas = replace(meas, deflection=replace(model, load_point=load))
         init = replace(init, arm=result.arm, trackers=dict(result.trackers),
                        markers=dict(result.markers))

@@ -104,39 +104,48 @@ def _link(j, qj, L, A):
 
 
 def _deflected(arm, deflection, q, L, A):
-    """Readings (file units) moved by deflection.yaml (docs/deflection.md): joint j's
-    angle + compliance m + backlash tanh(m / smoothing), m = z_{j-1} . ((p - o_{j-1}) x g)
-    with p the load point on the last frame and g gravity, in frame 0."""
+    """Readings (file units) moved by deflection.yaml (docs/deflection.md): the readings
+    less each joint's mean deflection (compliance mean_moment + backlash mean_tanh, 0
+    when the file has no means), then joint j's angle + compliance m + backlash
+    tanh(m / smoothing), m = z_{j-1} . ((p - o_{j-1}) x g) at those angles, with p the
+    load point on the last frame and g gravity, in frame 0."""
     Ld, Ad = ({"m": 1.0, "mm": 1e-3}[deflection["units"]["length"]],
               {"rad": 1.0, "deg": np.pi / 180}[deflection["units"]["angle"]])
+    terms = [deflection["joints"].get(j["name"]) for j in arm["joints"]]
+    out = np.array(q, float)
+    for k, t in enumerate(terms):
+        if t is not None:
+            out[k] -= (t["compliance"] * t.get("mean_moment", 0.0)
+                       + t["backlash"] * t.get("mean_tanh", 0.0)) * Ad / A
     T, axes = np.eye(4), []
-    for j, qj in zip(arm["joints"], q):
+    for j, qj in zip(arm["joints"], out):
         axes.append((T[:3, 2].copy(), T[:3, 3].copy()))
         T = T @ _link(j, qj, L, A)
     p = T[:3, :3] @ (np.array(deflection["load_point"], float) * Ld) + T[:3, 3]
     g = np.array(deflection["gravity"], float)
     g = g / np.linalg.norm(g)
-    out = np.array(q, float)
-    for k, j in enumerate(arm["joints"]):
-        terms = deflection["joints"].get(j["name"])
-        if terms is None:
+    moved = out.copy()
+    for k, t in enumerate(terms):
+        if t is None:
             continue
         z, o = axes[k]
         m = float(z @ np.cross(p - o, g))
-        dq = terms["compliance"] * Ad / Ld * m + terms["backlash"] * Ad * np.tanh(
+        dq = t["compliance"] * Ad / Ld * m + t["backlash"] * Ad * np.tanh(
             m / (deflection["smoothing"] * Ld))
-        out[k] += dq / A
-    return out
+        moved[k] += dq / A
+    return moved
 
 
-def independent_p1(result: Path, csv: Path, tracker="qualisys", marker="p1") -> np.ndarray:
+def independent_p1(result: Path, csv: Path, tracker="qualisys", marker="p1",
+                   rigid: bool = False) -> np.ndarray:
     """(N, 3) predicted minus measured point 1 (m) of a session CSV, from the result's
     arm.yaml and frames.yaml only: T = base2tracker A_1 ... A_n marker2last (and, when the
-    folder has a deflection.yaml, the readings moved by it first)."""
+    folder has a deflection.yaml and not ``rigid``, the readings moved by it first)."""
     arm = yaml.safe_load((result / "arm.yaml").read_text())
     frames = yaml.safe_load((result / "frames.yaml").read_text())
     defl_file = result / "deflection.yaml"
-    deflection = yaml.safe_load(defl_file.read_text()) if defl_file.is_file() else None
+    deflection = yaml.safe_load(defl_file.read_text()) \
+        if defl_file.is_file() and not rigid else None
     L = {"m": 1.0, "mm": 1e-3}[arm["units"]["length"]]
     A = {"rad": 1.0, "deg": np.pi / 180}[arm["units"]["angle"]]
 
@@ -220,8 +229,11 @@ def _dh_estimated(result: Path) -> int:
     return int((~frame & p["identifiable"].astype(str).str.lower().eq("true")).sum())
 
 
-def score(result: Path) -> tuple[float, ...]:
-    return tuple(rmse_mm(independent_p1(result, DATA / csv)) for csv, _ in SESSIONS.values())
+def score(result: Path, rigid: bool = False) -> tuple[float, ...]:
+    """Norm RMSE of p1 (mm) on the four sessions; ``rigid``: arm.yaml and frames.yaml
+    alone, without a deflection.yaml (the issue's outside check)."""
+    return tuple(rmse_mm(independent_p1(result, DATA / csv, rigid=rigid))
+                 for csv, _ in SESSIONS.values())
 
 
 def group_scores(result: Path) -> dict:
@@ -354,6 +366,10 @@ def main(argv=None) -> int:
             print(f"  {label:<58} {r['dh']:>3} " + " ".join(f"{v:>6.2f}" for v in r["rmse"])
                   + f"   {r['solve']:>7.2f} {r['wall']:>6.2f}"
                   + ("   <= FIGAROH full on all held-out" if beats else ""))
+            if (r["path"] / "deflection.yaml").is_file():
+                alone = score(r["path"], rigid=True)
+                print(f"  {'  its arm.yaml + frames.yaml alone (no deflection.yaml)':<58} "
+                      f"{'':>3} " + " ".join(f"{v:>6.2f}" for v in alone))
         print("\nper posture group, norm RMSE of p1 (mm): repeated / new / out of range "
               "(FIGAROH full_params: 2.34/2.84/5.31, 2.03/2.75/5.01, 1.91/2.64/3.77)")
         print(f"  {'model':<58} {'validation':>17} {'confirm-1403':>17} {'confirm-1504':>17}")

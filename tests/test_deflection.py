@@ -210,6 +210,18 @@ def test_result_folder_round_trip_and_evaluate(tmp_path):
     ev = evaluate(tmp_path / "R", _load(tmp_path / "D"), uncertainty="stated")
     assert ev.summary["all"]["position_rmse"] < 2.5 * 5e-5 * np.sqrt(3)
     assert 0.55 < ev.coverage["mahalanobis"][1] < 0.85
+    # the rigid part alone is the arm at the fitted poses' mean deflection: on held-out
+    # poses of the same truth nearly as good as a rigid fit, and better than the arm at
+    # no deflection (the rigid part without a reference, as earlier versions wrote it)
+    from probcal.analysis.metrics import heldout_errors
+    from probcal.model.deflection import arm_in_reference
+    rigid = calibrate(ds)
+    none = Deflection(joints=r.deflection.joints, load_point=LOAD)      # no reference
+    rms = {label: np.sqrt(np.mean(heldout_errors(arm, fr, held.poses)["position_error"] ** 2))
+           for label, arm, fr in (
+               ("fit", rigid.arm, rigid), ("part", r.arm, r),
+               ("no reference", arm_in_reference(r.arm, r.deflection, none), r))}
+    assert rms["part"] < 1.5 * rms["fit"] and rms["part"] < 0.95 * rms["no reference"], rms
     # without deflection.yaml the folder is a rigid model and much worse
     (tmp_path / "R" / "deflection.yaml").unlink()
     with pytest.raises(Exception, match="deflection"):
@@ -221,14 +233,48 @@ def _load(path):
     return load(path)
 
 
+def test_the_reference_is_a_reparametrization_of_the_independent_model():
+    """A model with a reference (mbar, tbar) and an arm whose deflecting joints' offsets
+    are larger by the mean deflection predicts the same link geometry as the independent
+    model without one; the arm alone is then the arm at the mean deflection."""
+    from dataclasses import replace
+    from probcal.model.deflection import arm_in_reference
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-2, 2, size=(20, PUMA.n))
+    c, b = (0.02, -0.012), (0.002, 0.0015)
+    plain = Deflection(joints=(1, 2), load_point=LOAD, values=[c[0], b[0], c[1], b[1]])
+    centred = plain.centred(PUMA, q)
+    arm = arm_in_reference(PUMA, plain, centred)          # offsets + the mean deflection
+    D = centred.regressor(arm, q)
+    assert np.abs(D.mean(axis=0)).max() < 1e-12          # its columns have mean 0 over q
+    dbar = centred.mean_deflection(PUMA.n)
+    np.testing.assert_allclose([arm.joints[j].theta_offset - PUMA.joints[j].theta_offset
+                                for j in range(PUMA.n)], dbar, atol=1e-15)
+    assert abs(dbar[1]) > 1e-3 and abs(dbar[2]) > 1e-4
+    ql = centred.link_angles(arm, q, D)
+    for i in range(len(q)):
+        want = chain(PUMA, true_link_angles(PUMA, q[i], (1, 2), c, b, LOAD, DOWN))
+        got = chain(arm, ql[i])
+        np.testing.assert_allclose(got[-1], want[-1], atol=1e-12)
+    # and back: the plain model is the centred one in no reference
+    zero = replace(centred, reference=np.zeros(4))
+    back = arm_in_reference(arm, centred, zero)
+    np.testing.assert_allclose(back.params, PUMA.params, atol=1e-15)
+
+
 def test_deflection_yaml_round_trip_in_other_units_and_its_errors():
-    model = Deflection(joints=(1, 2), load_point=LOAD, values=[0.02, 0.003, -0.01, 0.002])
+    model = Deflection(joints=(1, 2), load_point=LOAD, values=[0.02, 0.003, -0.01, 0.002],
+                       reference=[-0.2, -0.6, 0.03, 0.1])
     for units in (Units("mm", "deg"), Units("m", "rad")):
         back = from_dict(to_dict(model, PUMA, units), PUMA)
         np.testing.assert_allclose(back.values, model.values, rtol=1e-12)
+        np.testing.assert_allclose(back.reference, model.reference, rtol=1e-12)
         np.testing.assert_allclose(back.load_point, model.load_point, rtol=1e-12)
         assert back.smoothing == pytest.approx(model.smoothing)
     good = to_dict(model, PUMA, Units("mm", "deg"))
+    assert good["joints"]["j2"]["mean_moment"] == pytest.approx(-200.0)     # mm
+    older = {**good, "joints": {"j2": {"compliance": 0.1, "backlash": 0.2}}}   # no means
+    assert not from_dict(older, PUMA).reference.any()
     bad_cases = [({"joints": {"j9": {"compliance": 0, "backlash": 0}}}, "j9"),
                  ({"gravity": [0, 0, 0]}, "gravity"),
                  ({"smoothing": -1}, "smoothing"),
@@ -240,7 +286,13 @@ def test_deflection_yaml_round_trip_in_other_units_and_its_errors():
                  ({"units": {}}, "units must give exactly"),
                  ({"units": {"length": "mm"}}, "units must give exactly"),
                  ({"units": {"lenght": "mm", "angle": "deg"}}, "units must give exactly"),
-                 ({"extra": 1}, "unknown keys")]
+                 ({"extra": 1}, "unknown keys"),
+                 ({"joints": {"j2": {"compliance": 0.1, "backlash": 0, "mean_tanh": 1.5}}},
+                  "mean_tanh must be within"),
+                 ({"joints": {"j2": {"compliance": 0.1, "backlash": 0, "mean_moment": None}}},
+                  "mean_moment must be a number"),
+                 ({"joints": {"j2": {"compliance": 0.1, "backlash": 0, "offset": 1}}},
+                  "nothing else")]
     from probcal.errors import DatasetError
     for change, word in bad_cases:
         with pytest.raises(DatasetError, match=word):
@@ -391,7 +443,7 @@ def test_auto_deflection_with_auto_model_chooses_them_again_together():
     round of choices takes the flange rung (every rung scores alike under that error); the
     model chosen again with j2 in it is the prior rung, which is consistent with the
     stated noise and the truth; fit.yaml lists both rounds and which won."""
-    from probcal.analysis.consistency import trial_scores
+    from probcal.analysis.consistency import comparable_truth, trial_scores
     from probcal.arms import builtin_arm
     from probcal.choices import Choices, calibrate_with
     from probcal.simulate import simulate
@@ -406,5 +458,6 @@ def test_auto_deflection_with_auto_model_chooses_them_again_together():
     assert result.fit["model"]["name"] == "prior"
     assert [result.arm.joints[j].name for j in result.deflection.joints] == ["j2"]
     assert result.fit["p_value"] > 1e-3
-    scores = trial_scores(result.parameters, result.covariance, ds.truth_arm, result.arm)
+    scores = trial_scores(result.parameters, result.covariance,
+                          comparable_truth(ds, result.deflection), result.arm)
     assert scores["nees"] < 3 * scores["nees_dof"], scores

@@ -170,13 +170,10 @@ def test_the_user_path_with_joint_deflection_beats_figaroh_on_every_held_out_ses
     assert np.allclose(mine, theirs[["ex", "ey", "ez"]].to_numpy(), atol=1e-9)
     rmse = bench.score(res)
     assert all(v < f - 0.3 for v, f in zip(rmse[1:], FULL[1:])), rmse
-    # the rigid part alone is not the calibrated model (the docs say so)
-    rigid = work / "user-deflection-rigid"
-    import shutil
-    shutil.copytree(res, rigid)
-    (rigid / "deflection.yaml").unlink()
-    assert bench.rmse_mm(bench.independent_p1(rigid, bench.DATA / bench.SESSIONS[
-        "validation"][0])) > rmse[1] + 1.0
+    # the rigid part alone is the arm at the training poses' mean deflection: a sensible
+    # rigid model (better than the joint offsets' 4.11 mm), without what the deflection adds
+    alone = bench.score(res, rigid=True)[1]
+    assert rmse[1] + 0.5 < alone < 3.8, (alone, rmse)
     assert fit["seconds"]["with_selection"] > sel["seconds"] + \
         fit["joint_sigma_selection"]["seconds"]
 

@@ -259,3 +259,20 @@ def test_a_urdf_not_in_its_declared_encoding_is_a_one_line_error(tmp_path, capsy
                     tmp_path / "a.yaml")
     assert code == 2 and "\n" not in err and "not utf-8 text" in err and str(bad) in err
     assert not (tmp_path / "a.yaml").exists()
+
+
+def test_a_deflection_result_exports_its_rigid_part_at_the_mean_deflection(tiago_result,
+                                                                          capsys):
+    """The URDF of a result with deflection.yaml is arm.yaml's geometry, the arm at the
+    training poses' mean deflection, and the command says what it lacks."""
+    w = tiago_result
+    assert main(["calibrate", str(w / "train"), "--out", str(w / "result-deflection"),
+                 "--model", "flange", "--deflection", "arm_6_joint", "--quiet"]) == 0
+    d = load_result(w / "result-deflection")["deflection"]
+    assert d.mean_deflection(8)[6] != 0
+    capsys.readouterr()
+    out = w / "deflection.urdf"
+    assert main(["model", "to-urdf", str(w / "result-deflection"), "--urdf", str(TIAGO_URDF),
+                 "--base", "base_footprint", "--tip", "wrist_ft_tool_link",
+                 "--out", str(out)]) == 0
+    assert "the arm at the fitted poses' mean deflection" in capsys.readouterr().out

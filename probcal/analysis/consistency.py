@@ -142,6 +142,19 @@ def sigma_coverage(errors, stds, k: float = 1.0) -> np.ndarray:
         return np.isfinite(s) & (e <= k * s)
 
 
+def comparable_truth(dataset, deflection=None) -> Arm | None:
+    """The dataset's truth arm in the parametrization of an estimate with the joint
+    ``deflection`` (probcal.model.deflection): the estimate's joint offsets are relative
+    to its reference (the fitted poses' mean deflection), the truth's to none, so the
+    truth's offsets are moved to the estimate's reference. ``truth_arm`` itself without
+    a deflection on either side."""
+    truth, td = dataset.truth_arm, getattr(dataset, "truth_deflection", None)
+    if truth is None or td is None or deflection is None:
+        return truth
+    from probcal.model.deflection import arm_in_reference
+    return arm_in_reference(truth, td, deflection)
+
+
 def trial_scores(result_parameters: pd.DataFrame, result_covariance: pd.DataFrame,
                  truth_arm: Arm, estimated_arm: Arm | None = None) -> dict:
     """One trial's scores (a flat dict, the summary-row layout):

@@ -259,8 +259,11 @@ def run_to_urdf(args) -> int:
         print(f"marker {name}: in the {args.tip} link:  {pose}")
     if deflection is not None:
         joints = ", ".join(arm.joints[j].name for j in deflection.joints)
+        rigid = ("the arm at the fitted poses' mean deflection, without the deflection's "
+                 "change with the posture" if deflection.reference.any() else
+                 "the rigid geometry fitted together with it (a result of an earlier "
+                 "version: at no deflection), which predicts well only with the deflection "
+                 "applied to the joint readings")
         print(f"note: the result's joint deflection ({joints}; deflection.yaml) has no URDF "
-              f"form: this URDF is the rigid geometry fitted together with it, which "
-              f"predicts well only with the deflection applied to the joint readings "
-              f"(docs/deflection.md)")
+              f"form: this URDF is {rigid} (docs/deflection.md)")
     return 0

@@ -3,20 +3,29 @@
 A joint reading is not the link's angle when the joint gives under load. For revolute
 joint j (1-based, axis z_{j-1} through o_{j-1}, frame 0 coordinates) the link angle is
 
-    q_link_j = q_j + c_j m_j(q) + b_j tanh(m_j(q) / s)
+    q_link_j = q'_j + c_j m_j(q') + b_j tanh(m_j(q') / s),   q'_j = q_j - dbar_j
 
-- ``m_j(q) = z_{j-1} . ((p_load - o_{j-1}) x g)`` (m): the moment about the joint's axis
+- ``m_j(q') = z_{j-1} . ((p_load - o_{j-1}) x g)`` (m): the moment about the joint's axis
   of a unit force along gravity ``g`` (a unit vector in frame 0) at the load point
-  ``p_load`` (fixed in the last frame n); the weight of the hand and tool is lumped there.
-  Positive when gravity turns the joint positively.
+  ``p_load`` (fixed in the last frame n), with the arm at ``q'``; the weight of the hand and
+  tool is lumped there. Positive when gravity turns the joint positively.
 - ``c_j`` (rad/m) is the joint's compliance: its deflection per metre of that moment arm
   (the weight over the joint's stiffness);
 - ``b_j`` (rad) is half its backlash: gravity holds the joint against one end of its free
   play or the other, by the sign of the moment; ``s`` (m, :data:`SMOOTHING`) smooths the
   switch where the moment changes sign.
+- ``dbar_j = c_j mbar_j + b_j tbar_j`` is the mean deflection over the fitted poses:
+  ``mbar_j`` and ``tbar_j`` (the ``reference``, fixed at the start of a calibration) are the
+  means of ``m_j`` and of ``tanh(m_j / s)`` over them. It is a reparametrization, exact
+  for every prediction: the arm's ``theta_offset`` of joint j is larger by ``dbar_j`` than
+  without it, and the readings are reduced by it first. What it buys is the rigid part:
+  the arm alone (arm.yaml without deflection.yaml) is the arm at the fitted poses' mean
+  deflection rather than at none, a sensible rigid model for a reader who ignores the
+  deflection. A model without a reference (a simulator's truth, an older
+  deflection.yaml) has zeros and ``q' = q``.
 
 Both enter the kinematics only through the joint readings and linearly: ``q_link = q +
-D(q) e`` with ``e`` the deflection parameters (per modelled joint: compliance, then
+D(q) e`` (``D``'s columns are ``m_j(q') - mbar_j`` and ``tanh(m_j(q') / s) - tbar_j``) with ``e`` the deflection parameters (per modelled joint: compliance, then
 backlash) and ``D`` (N, n, k) the regressor. Within one solve ``D`` is fixed (computed at
 that solve's starting geometry); probcal.calibration then solves again with ``D`` at the
 estimate (the calibrated arm, the load point at the estimated markers' centroid) until the
@@ -52,6 +61,9 @@ class Deflection:
     # (2 k,) bool: terms estimated; a held one stays at its value (0: not determined)
     free: np.ndarray | None = None
     held: dict = field(default_factory=dict)   # held term name -> why
+    # (2 k,) [mbar_j, tbar_j] per joint: the means of the regressor's columns [m_j,
+    # tanh(m_j / s)] over the fitted poses (the module docstring); None = zeros
+    reference: np.ndarray | None = None
 
     def __post_init__(self):
         g = np.asarray(self.gravity, dtype=float)
@@ -71,6 +83,11 @@ class Deflection:
         if f.shape != (self.size,):
             raise ValueError(f"deflection free mask must be ({self.size},), got {f.shape}")
         object.__setattr__(self, "free", f)
+        r = np.zeros(self.size) if self.reference is None else \
+            np.asarray(self.reference, dtype=float)
+        if r.shape != (self.size,) or not np.all(np.isfinite(r)):
+            raise ValueError(f"deflection reference must be ({self.size},) finite, got {r!r}")
+        object.__setattr__(self, "reference", r)
 
     @property
     def size(self) -> int:
@@ -89,20 +106,68 @@ class Deflection:
         return replace(self, values=np.asarray(values, dtype=float))
 
     def regressor(self, arm: Arm, q) -> np.ndarray:
-        """D (N, n, k): d q_link / d e at readings ``q`` (N, n) for ``arm``'s geometry."""
+        """D (N, n, k): d q_link / d e at readings ``q`` (N, n) for ``arm``'s geometry (its
+        offsets relative to this model's reference: the moment arms are evaluated at
+        ``q`` minus the mean deflection)."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        return self._columns(arm, q - self.mean_deflection(arm.n)) - \
+            self._spread(arm.n, self.reference)
+
+    def mean_deflection(self, n: int) -> np.ndarray:
+        """(n,) the deflection that the reference takes out of the link angles, per joint
+        (``compliance * mean_moment + backlash * mean_tanh``; 0 for other joints)."""
+        return self._spread(n, self.reference) @ self.values
+
+    def centred(self, arm: Arm, q) -> "Deflection":
+        """This model, taken to have no reference (``arm``'s offsets relative to none),
+        with its reference at the means of its regressor's columns over the readings
+        ``q`` (N, n): the poses about to be fitted."""
+        cols = self._columns(arm, np.atleast_2d(np.asarray(q, dtype=float)))
+        return replace(self, reference=np.array(
+            [cols[:, j, 2 * i + t].mean() for i, j in enumerate(self.joints)
+             for t in range(len(TERMS))]))
+
+    def joint_shift(self, n: int, other: "Deflection") -> np.ndarray:
+        """(n,) what to add to ``theta_offset`` to express this model's arm in ``other``'s
+        reference (for the joints both model; the others unchanged): e.g. a simulator's
+        truth, which has none, beside an estimate whose reference is the fitted poses'."""
+        ref = self.reference.copy()
+        for i, j in enumerate(self.joints):
+            if j in other.joints:
+                k = other.joints.index(j)
+                ref[2 * i:2 * i + 2] = other.reference[2 * k:2 * k + 2]
+        return self._spread(n, ref - self.reference) @ self.values
+
+    def _columns(self, arm: Arm, q) -> np.ndarray:
+        """The regressor's columns [m_j, tanh(m_j / s)] at readings ``q`` for ``arm``
+        (taken as is), without the reference."""
         m = moment_arms(arm, q, self.load_point, self.gravity)
-        N = m.shape[0]
-        D = np.zeros((N, arm.n, self.size))
+        D = np.zeros((m.shape[0], arm.n, self.size))
         for i, j in enumerate(self.joints):
             D[:, j, 2 * i] = m[:, j]
             D[:, j, 2 * i + 1] = np.tanh(m[:, j] / self.smoothing)
         return D
+
+    def _spread(self, n: int, per_term) -> np.ndarray:
+        """(n, k): ``per_term`` (k,) in its joint's row."""
+        out = np.zeros((n, self.size))
+        for i, j in enumerate(self.joints):
+            out[j, 2 * i:2 * i + 2] = per_term[2 * i:2 * i + 2]
+        return out
 
     def link_angles(self, arm: Arm, q, D: np.ndarray | None = None) -> np.ndarray:
         """q_link (N, n) = q + D e (``D`` from :meth:`regressor` when not given)."""
         q = np.atleast_2d(np.asarray(q, dtype=float))
         D = self.regressor(arm, q) if D is None else D
         return q + D @ self.values
+
+
+def arm_in_reference(arm: Arm, model: Deflection, other: Deflection) -> Arm:
+    """``arm`` (whose joint angles ``model`` deflects) with the joint offsets that predict
+    the same under ``other``'s reference (:meth:`Deflection.joint_shift`)."""
+    shift = model.joint_shift(arm.n, other)
+    return replace(arm, joints=tuple(replace(j, theta_offset=j.theta_offset + s) if s else j
+                                     for j, s in zip(arm.joints, shift)))
 
 
 def moment_arms(arm: Arm, q, load_point, gravity) -> np.ndarray:
@@ -201,17 +266,23 @@ def to_dict(model: Deflection, arm: Arm, units) -> dict:
     joints = {}
     for i, j in enumerate(model.joints):
         c, b = model.values[2 * i:2 * i + 2]
-        joints[arm.joints[j].name] = {"compliance": float(c / (A / L)), "backlash": float(b / A)}
+        rm, rt = model.reference[2 * i:2 * i + 2]
+        joints[arm.joints[j].name] = {"compliance": float(c / (A / L)), "backlash": float(b / A),
+                                      "mean_moment": float(rm / L), "mean_tanh": float(rt)}
     return {"units": units.to_dict(),
-            "model": "q_link = q + compliance * m + backlash * tanh(m / smoothing), m the "
-                     "moment arm of a unit force along gravity at load_point about the "
-                     "joint's axis",
+            "model": MODEL_TEXT,
             "gravity": [float(v) for v in model.gravity],
             "load_point": [float(v / L) for v in model.load_point],
             "smoothing": float(model.smoothing / L),
             "joints": joints}
 
 
+MODEL_TEXT = ("q_link = q' + compliance * m + backlash * tanh(m / smoothing), q' = q - "
+              "(compliance * mean_moment + backlash * mean_tanh), m the moment arm at q' of a "
+              "unit force along gravity at load_point about the joint's axis (the means, over "
+              "the fitted poses, 0 when absent)")
+#: per joint: the two terms, and optionally the reference (0 when absent: older files)
+JOINT_KEYS = TERMS + ("mean_moment", "mean_tanh")
 KEYS = ("units", "model", "gravity", "load_point", "smoothing", "joints")
 
 
@@ -260,12 +331,18 @@ def from_dict(data, arm: Arm, file=None) -> Deflection:
         j = arm.joint_index(name)
         if arm.joints[j].type != "revolute":
             fail(f"{name} is {arm.joints[j].type}; only revolute joints deflect")
-        if not isinstance(terms, dict) or set(terms) != set(TERMS):
-            fail(f"{name} must have exactly compliance and backlash")
+        if not isinstance(terms, dict) or not set(TERMS) <= set(terms) <= set(JOINT_KEYS):
+            fail(f"{name} must have compliance and backlash (and optionally mean_moment and "
+                 f"mean_tanh), nothing else")
         c = _number(terms["compliance"], file, f"{name}.compliance")
         b = _number(terms["backlash"], file, f"{name}.backlash")
-        values[j] = (c * A / L, b * A)
+        rm = _number(terms.get("mean_moment", 0.0), file, f"{name}.mean_moment")
+        rt = _number(terms.get("mean_tanh", 0.0), file, f"{name}.mean_tanh")
+        if not abs(rt) <= 1:
+            fail(f"{name}.mean_tanh must be within -1 ... 1 (a mean of tanh), got {rt!r}")
+        values[j] = ((c * A / L, b * A), (rm * L, rt))
     order = sorted(values)
     return Deflection(joints=tuple(order), load_point=load, gravity=gravity,
                       smoothing=smoothing * L,
-                      values=np.concatenate([values[j] for j in order]))
+                      values=np.concatenate([values[j][0] for j in order]),
+                      reference=np.concatenate([values[j][1] for j in order]))

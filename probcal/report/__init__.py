@@ -232,10 +232,13 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
     return chi2, table, pos
 
 
-def _truth(dataset, params: pd.DataFrame, cov: pd.DataFrame | None, units: Units):
-    """Add truth, error, z to the DH rows (and deflection rows, with truth/deflection.yaml);
-    NEES of those estimated."""
-    truth_arm = dataset.truth_arm
+def _truth(dataset, params: pd.DataFrame, cov: pd.DataFrame | None, units: Units,
+           deflection=None):
+    """Add truth, error, z to the DH rows (and deflection rows, with truth/deflection.yaml;
+    the truth's joint offsets in the reference of the result's ``deflection``); NEES of
+    those estimated."""
+    from probcal.analysis.consistency import comparable_truth
+    truth_arm = comparable_truth(dataset, deflection)
     scale = np.array([units.scale(k) for k in truth_arm.param_kinds])
     truth = dict(zip(truth_arm.param_names, truth_arm.params / scale))
     td = getattr(dataset, "truth_deflection", None)
@@ -318,7 +321,7 @@ def collect(result_dir, dataset_dir=None, progress: Progress = None) -> ReportDa
                           + "; the result may have been made with other data or "
                             "settings than these.")
     if dataset.truth_arm is not None:
-        data.truth = _truth(dataset, params, cov, units)
+        data.truth = _truth(dataset, params, cov, units, res.get("deflection"))
     return data
 
 
