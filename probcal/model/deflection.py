@@ -25,8 +25,9 @@ joint j (1-based, axis z_{j-1} through o_{j-1}, frame 0 coordinates) the link an
   deflection.yaml) has zeros and ``q' = q``.
 
 Both enter the kinematics only through the joint readings and linearly: ``q_link = q +
-D(q) e`` (``D``'s columns are ``m_j(q') - mbar_j`` and ``tanh(m_j(q') / s) - tbar_j``) with ``e`` the deflection parameters (per modelled joint: compliance, then
-backlash) and ``D`` (N, n, k) the regressor. Within one solve ``D`` is fixed (computed at
+D(q) e`` with ``e`` the deflection parameters (per modelled joint: compliance, then
+backlash) and ``D`` (N, n, k) the regressor, whose columns are ``m_j(q') - mbar_j`` and
+``tanh(m_j(q') / s) - tbar_j``. Within one solve ``D`` is fixed (computed at
 that solve's starting geometry); probcal.calibration then solves again with ``D`` at the
 estimate (the calibrated arm, the load point at the estimated markers' centroid) until the
 load point settles, so that the fit and evaluation, which computes ``D`` at the
