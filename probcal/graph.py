@@ -36,6 +36,11 @@ from probcal.model import kinematics as kin
 from probcal.model.arm import Arm
 
 METHODS = ("open-loop", "cpa", "jmm")
+#: JMM: every trial in one factor with its latents (true wrench, or lam for n < 6)
+#: profiled out (probcal.factors.wrench._Profile), with or without a robust kernel. False
+#: builds the reference graph with the latents as variables, WRENCH_CHUNK trials a factor:
+#: the same optimum and marginals (tests compare them), but its cost grows as K^2
+PROFILE_JMM = True
 WRENCH_CHUNK = 8      # JMM trials per static-wrench factor (each with its true-wrench variable)
 # JMM n < 6: sigma of the preload's gauge prior, in wrench sigmas. Loose against the data
 # (the trials hold w0's other part to sigma / sqrt(K)), and no looser: at 100 GTSAM's
@@ -296,7 +301,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
             graph.add(gtsam.PriorFactorVector(
                 ok, w0, gtsam.noiseModel.Diagonal.Sigmas(PRELOAD_PRIOR * sig6)))
             base = replace(batch, robust=robust, robust_k=kval(arm.n + 6))
-            if robust is None:
+            if PROFILE_JMM:
                 # every trial in one factor, its lam_i profiled out (variable projection):
                 # the same optimum and marginals as lam variables, without K / 8 factors
                 # and variables (GTSAM hands each Python factor a copy of all the
@@ -306,7 +311,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
                                           latent=arm.n, profiled=True))
                 graph.add(make_span_profile_factor(layout, base, dh_keys, sensor_key, gk, qk,
                                                    ok, q_const=q0))
-            else:                   # a robust kernel: lam_i as variables, 8 trials a factor
+            else:                   # the reference: lam_i as variables, 8 trials a factor
                 JF0 = kin.geometric_jacobian(init.arm, q0[None, :], init.sensor2base)[0]
                 lam0 = np.linalg.lstsq(JF0, (batch.wrench - w0).T, rcond=None)[0].T  # (K, n)
                 for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
@@ -323,13 +328,14 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
                                                lk, q_const=q0))
         elif meas.latent_wrenches:
             # errors in variables: each trial's true wrench has a prior at the measured
-            # one, so only the torque noise whitens the static-wrench rows. With a robust
-            # kernel the true wrenches are variables, in chunks of trials each with its
-            # own (one dense variable of 6 K would cost O(K^3) to eliminate).
+            # one, so only the torque noise whitens the static-wrench rows (a robust
+            # kernel acts on the torque rows). In the reference graph the true wrenches
+            # are variables, in chunks of trials each with its own (one dense variable of
+            # 6 K would cost O(K^3) to eliminate).
             sig6 = batch.wrench_sigma
             base = replace(batch, robust=robust, robust_k=kval(arm.n),
                            whitener=np.eye(arm.n) / batch.torque_sigma)
-            if robust is None:
+            if PROFILE_JMM:
                 # every trial in one factor, its true wrench profiled out (as lam above):
                 # per trial its n torque rows, then its 6 measured-wrench rows
                 factors.append(FactorInfo("jmm", "wrenches", "wrench", graph.size(),
@@ -337,7 +343,7 @@ def build(meas: Measurements, init: InitialValues, free: np.ndarray, *, robust=N
                                           profiled=True))
                 graph.add(make_wrench_profile_factor(layout, base, dh_keys, sensor_key, gk,
                                                      qk, q_const=q0))
-            else:                   # a robust kernel: true wrenches as variables, 8 a factor
+            else:                   # the reference: true wrenches as variables, 8 a factor
                 for ci, start in enumerate(range(0, len(batch.tau), WRENCH_CHUNK)):
                     rows = slice(start, start + WRENCH_CHUNK)
                     part = replace(base, tau=batch.tau[rows], wrench=batch.wrench[rows])

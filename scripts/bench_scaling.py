@@ -13,6 +13,8 @@ is not counted). Cases (N: rows of the measurement tables):
 - ``jmm5``: sarcos5, the Jacobian measurement alone, 5 joints (the wrench-span model,
   a latent lambda per trial; N = trials);
 - ``jmm7``: iiwa14, JMM alone, 7 joints;
+- ``jmm7-robust``: the same with a Huber kernel (each trial's true wrench found by an
+  inner Newton solve, docs/methods.md);
 - ``fused``: puma560, open loop + CPA + JMM in one graph;
 - ``deflection``: puma560, open loop (3 markers) whose j2 and j3 deflect under the tool's
   weight, calibrated with ``deflection=["j2", "j3"]`` (docs/deflection.md).
@@ -25,11 +27,12 @@ last step alone, and a verdict: 'linear' when both are at most 1.15
 tail of N^1.2-1.5). Found by this measurement and fixed: a full SVD in the circle fit
 (its points x points U; 3.2 GB at 20000 points), a JMM gauge prior so loose that GTSAM's
 marginals failed and the dense fallback grew as K^3, and a JMM factor and variable per
-8 trials (GTSAM copies every value into each Python factor call: K^2). Peak memory is
+8 trials (GTSAM copies every value into each Python factor call: K^2), kept with a robust
+kernel until that too was profiled (jmm7-robust). Peak memory is
 tracemalloc's (Python and numpy; GTSAM's C++ memory is not counted).
 
-    python scripts/bench_scaling.py [--cases cpa,jmm5,jmm7,fused,deflection] [--scales 1,2,4,8]
-                                    [--repeats 2] [--seed 0]
+    python scripts/bench_scaling.py [--cases cpa,jmm5,jmm7,jmm7-robust,fused,deflection]
+                                    [--scales 1,2,4,8] [--repeats 2] [--seed 0]
 
 Exit status 0, or 1 when a case is not linear.
 """
@@ -51,6 +54,7 @@ CASES = {  # name: (arm, methods, simulate options at scale k[, calibrate option
     "cpa": ("puma560", ["cpa"], lambda k: {"cpa_points": 160 * k}),
     "jmm5": ("sarcos5", ["jmm"], lambda k: {"jmm_repeats": 10 * k}),
     "jmm7": ("iiwa14", ["jmm"], lambda k: {"jmm_repeats": 10 * k}),
+    "jmm7-robust": ("iiwa14", ["jmm"], lambda k: {"jmm_repeats": 10 * k}, {"robust": "huber"}),
     "fused": ("puma560", ALL, lambda k: {"poses": 200 * k, "cpa_points": 40 * k,
                                          "jmm_repeats": 4 * k}),
     "deflection": ("puma560", ["open-loop"], lambda k: {"poses": 100 * k, "markers": 3,

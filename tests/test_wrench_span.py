@@ -263,13 +263,51 @@ def test_profiled_lam_has_the_exact_gradient_and_the_schur_complement():
     np.testing.assert_allclose(A.T @ A, schur, rtol=1e-8, atol=1e-8 * np.abs(schur).max())
 
 
+@pytest.mark.parametrize("kind", ["huber", "cauchy"])
+def test_robust_profile_has_the_exact_gradient(kind):
+    """With a robust kernel each trial's latent is found by an inner Newton solve: the
+    profiled residual's J^T r is the gradient of the profiled cost (central differences)
+    for both JMM models (true wrenches for 6 joints, lam for 5)."""
+    import sys
+    from dataclasses import replace
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_factors import num_params, num_vec, random_arm, random_pose
+    from probcal.factors.wrench import span_profile_residuals, wrench_profile_residuals
+    rng = np.random.default_rng(33)
+    for n in (5, 6):
+        arm = random_arm(rng, n)
+        q0, S, c = rng.normal(size=n), random_pose(rng), rng.normal(size=n)
+        K, w0 = 5, rng.normal(size=6)
+        b = WrenchBatch(rng.normal(size=(K, n)), rng.normal(size=(K, 6)), 0.1, 0.5, 0.05,
+                        robust=kind, robust_k=1.0)
+        if n == 5:
+            f = lambda a, cc: span_profile_residuals(a, b, q0, S, cc, w0, False)  # noqa: E731
+            r, (Jp, _, Jc, _, _) = span_profile_residuals(arm, b, q0, S, c, w0)
+        else:
+            b = replace(b, whitener=np.eye(n) / b.torque_sigma)
+            f = lambda a, cc: wrench_profile_residuals(a, b, q0, S, cc, False)  # noqa: E731
+            r, (Jp, _, Jc, _) = wrench_profile_residuals(arm, b, q0, S, c)
+        cost = lambda a=arm, cc=c: np.atleast_1d(0.5 * np.sum(f(a, cc) ** 2))  # noqa: E731
+        plain = replace(b, robust=None)
+        assert not np.allclose(cost(), 0.5 * np.sum((span_profile_residuals(
+            arm, plain, q0, S, c, w0, False) if n == 5 else wrench_profile_residuals(
+            arm, plain, q0, S, c, False)) ** 2))                 # the kernel acts
+        # Huber's second derivative jumps at k: central differences are good to O(h) there
+        tol = dict(rtol=1e-5, atol=1e-6) if kind == "cauchy" else dict(rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(Jp.T @ r, num_params(lambda a: cost(a=a), arm)[0], **tol)
+        np.testing.assert_allclose(Jc.T @ r, num_vec(lambda x: cost(cc=x), c)[0], **tol)
+
+
 @pytest.mark.parametrize("name", ["sarcos5", "puma560"])
-def test_jmm_is_one_factor_and_the_same_fit_as_latent_variables(name):
+def test_jmm_is_one_factor_and_the_same_fit_as_latent_variables(name, monkeypatch):
     """All trials in one factor, their lam (5 joints) or true wrenches (6) profiled out:
     the graph no longer grows by a factor and a variable per 8 trials (whose Python
     callbacks each copied every value: K^2), and the fit has the estimates, standard
-    deviations, chi-square and dof of the latents as variables (taken with a Huber kernel
-    too wide to act)."""
+    deviations, chi-square and dof of the reference graph with the latents as variables
+    (graph.PROFILE_JMM False), without a kernel and with either robust kernel (the
+    realistic profile's errors make them act)."""
+    from probcal import graph
     from probcal.calibration import calibrate
     from probcal.graph import build
     from probcal.problem import initial_values, measurements
@@ -281,12 +319,23 @@ def test_jmm_is_one_factor_and_the_same_fit_as_latent_variables(name):
         sizes.append(build(meas, initial_values(ds, meas),
                            np.ones(ds.arm.n_params, dtype=bool)).graph.size())
     assert sizes[0] == sizes[1]
-    profiled = calibrate(ds)
-    variables = calibrate(ds, robust="huber", robust_k=1e9)
-    a = profiled.parameters.set_index("name")
-    b = variables.parameters.set_index("name")
-    est = b["std"].notna()
-    assert (((a.estimate - b.estimate)[est] / b["std"][est]).abs() < 1e-5).all()
-    np.testing.assert_allclose(a["std"][est], b["std"][est], rtol=1e-6)
-    assert profiled.fit["dof"] == variables.fit["dof"]
-    assert profiled.fit["chi2"] == pytest.approx(variables.fit["chi2"], rel=1e-7)
+    rough = simulate(builtin_arm(name), ["jmm"], "sarcos1993", 4, jmm_repeats=8)
+    for data, robust in ((ds, None), (rough, "huber"), (rough, "cauchy")):
+        k = None if robust is None else 1.0            # narrow: many trials beyond it
+        profiled = calibrate(data, robust=robust, robust_k=k)
+        monkeypatch.setattr(graph, "PROFILE_JMM", False)
+        variables = calibrate(data, robust=robust, robust_k=k)
+        monkeypatch.setattr(graph, "PROFILE_JMM", True)
+        if robust is not None:
+            assert profiled.fit["chi2"] < 0.99 * calibrate(data).fit["chi2"]   # it acts
+        a = profiled.parameters.set_index("name")
+        b = variables.parameters.set_index("name")
+        est = b["std"].notna()
+        # both to LM's stopping tolerance: with a narrow kernel the cost is flat along some
+        # directions (the chi-squares agree to 1e-10, the estimates to 2e-4 std)
+        tol = 1e-5 if robust is None else 1e-3
+        assert (((a.estimate - b.estimate)[est] / b["std"][est]).abs() < tol).all(), robust
+        np.testing.assert_allclose(a["std"][est], b["std"][est],
+                                   rtol=1e-6 if robust is None else 1e-4)
+        assert profiled.fit["dof"] == variables.fit["dof"]
+        assert profiled.fit["chi2"] == pytest.approx(variables.fit["chi2"], rel=1e-7)

@@ -91,6 +91,16 @@ def _rho2_psi(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarra
     raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
 
 
+def kernel_slopes(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """``psi(e) = rho'(e)`` and ``psi'(e) = rho''(e)`` of the kernel (e > 0)."""
+    if kind == "huber":
+        return np.minimum(e, k), (e <= k).astype(float)
+    if kind == "cauchy":
+        u = (e / k) ** 2
+        return e / (1.0 + u), (1.0 - u) / (1.0 + u) ** 2
+    raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
+
+
 def robust_scale(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:
     """Scale s(e) for whitened measurement norms ``e`` so that ``(s e)^2 = 2 rho(e)``
     (:class:`RobustRows` on one-component rows)."""

@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from probcal.factors.common import ParamLayout, RobustRows, set_jacobians
+from probcal.factors.common import ParamLayout, RobustRows, kernel_slopes, set_jacobians
 from probcal.model import kinematics as kin
 from probcal.spatial import cross, skew
 
@@ -208,13 +208,109 @@ def _projector(A: np.ndarray) -> np.ndarray:
     return np.eye(A.shape[0]) - Q @ Q.T
 
 
+#: the inner solve of a robust profile: at most this many Newton steps; a trial stops when
+#: its Newton decrement is below PROFILE_TOL times its cost (or no step lowers its cost)
+PROFILE_ITERATIONS = 50
+PROFILE_TOL = 1e-12       # Newton converges quadratically: the next step would be ~1e-24
+
+
+class _Profile:
+    """Per trial i the latent x_i that minimizes ``|E_i|^2``, with ``E_i`` the residual
+    ``r_i = b_i + A x_i`` (K, m) under a robust kernel on its first ``rows`` components
+    (one measurement; RobustRows) and plain on the rest. Without a kernel the minimum is
+    linear, ``x_i = -A^+ b_i``, and one projector serves all trials; with one, each trial's
+    is found by Newton's method from there (the kernel's exact Hessian; Gauss-Newton where
+    it is not positive definite; a step that raises a trial's cost is halved) and has its
+    own projector. ``residual``: E at the minimum; ``project(X)``: raw Jacobian rows X
+    (K, m, P) of r at fixed x -> those of the profiled residual (kernel applied, then
+    ``I - A_e A_e^+`` with ``A_e`` = dE/dx), whose gradient is exact and whose
+    Gauss-Newton matrix is the Schur complement of the x block."""
+
+    def __init__(self, b: np.ndarray, A: np.ndarray, kind: str | None, k: float, rows: int):
+        self.kind, self.k, self.rows, self.A = kind, k, rows, A
+        self.x = -np.linalg.lstsq(A, b.T, rcond=None)[0].T                # (K, p)
+        if kind is None:
+            self.P = _projector(A)
+            self.residual = b @ self.P                                    # P symmetric
+            return
+        self.b = b
+        K = len(b)
+        E, robust = self._at(self.x)
+        cost = np.sum(E * E, axis=1)
+        active = np.ones(K, dtype=bool)          # trials still moving
+        for _ in range(PROFILE_ITERATIONS):
+            g, H = self._newton(self.x)
+            dx = -self._solve(H, g)
+            active &= -np.sum(g * dx, axis=1) > PROFILE_TOL * np.maximum(cost, 1.0)
+            if not active.any():
+                break
+            step = active.astype(float)
+            for _ in range(40):
+                x_new = self.x + step[:, None] * dx
+                E_new, _ = self._at(x_new)
+                worse = np.sum(E_new * E_new, axis=1) > cost
+                if not worse.any():
+                    break
+                step[worse] *= 0.5
+            active &= ~worse                      # no step lowers its cost: at its floor
+            self.x[~worse] = x_new[~worse]
+            E, robust = self._at(self.x)
+            cost = np.sum(E * E, axis=1)
+        self.robust = robust
+        self.residual = E
+        Q, _ = np.linalg.qr(self._apply(robust, np.broadcast_to(A, (K,) + A.shape)))
+        self.Q = Q                                                        # (K, m, p)
+
+    def _newton(self, x):
+        """Gradient (K, p) and Hessian (K, p, p) of half the cost in x: the kernel rows'
+        Hessian in r is ``(psi / e) I + (psi' - psi / e) u u^T`` (u = r / e), the others'
+        I; the Gauss-Newton matrix where that is not positive definite."""
+        r = self.b + x @ self.A.T
+        rk = r[:, :self.rows]
+        e = np.maximum(np.linalg.norm(rk, axis=1), 1e-300)
+        psi, dpsi = kernel_slopes(self.kind, e, self.k)
+        u = rk / e[:, None]
+        K, m = r.shape
+        Hr = np.broadcast_to(np.eye(m), (K, m, m)).copy()
+        Hr[:, :self.rows, :self.rows] = (psi / e)[:, None, None] * np.eye(self.rows) + \
+            (dpsi - psi / e)[:, None, None] * u[:, :, None] * u[:, None, :]
+        gr = r.copy()
+        gr[:, :self.rows] = psi[:, None] * u
+        g = gr @ self.A
+        H = self.A.T @ (Hr @ self.A)                                        # (K, p, p)
+        definite = np.all(np.linalg.eigvalsh(H) > 0, axis=1)
+        if not definite.all():
+            robust = self._at(x)[1]
+            Ae = self._apply(robust, np.broadcast_to(self.A, (K,) + self.A.shape))
+            H[~definite] = (np.swapaxes(Ae, 1, 2) @ Ae)[~definite]
+        return g, H
+
+    @staticmethod
+    def _solve(H, g):
+        return np.linalg.solve(H, g[..., None])[..., 0]
+
+    def _at(self, x):
+        r = self.b + x @ self.A.T
+        robust = RobustRows(self.kind, r[:, :self.rows], self.k)
+        return np.concatenate([robust.residual, r[:, self.rows:]], axis=1), robust
+
+    def _apply(self, robust, X):
+        return np.concatenate([robust.apply(X[:, :self.rows]), X[:, self.rows:]], axis=1)
+
+    def project(self, X: np.ndarray) -> np.ndarray:
+        """(K, m, P) -> (K m, P)."""
+        K, m = X.shape[:2]
+        if self.kind is None:
+            return (self.P @ X).reshape(K * m, -1)
+        Y = self._apply(self.robust, X)
+        return (Y - self.Q @ (np.swapaxes(self.Q, 1, 2) @ Y)).reshape(K * m, -1)
+
+
 def wrench_profile_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True):
     """Errors in variables with the trials' true wrenches profiled out: per trial
     ``[(tau_i - c - J_F^T w_i) / sigma_tau (n); (w_i - w_meas_i) / sigma_w (6)]`` at the
-    best ``w_i`` (see above), K (n + 6) in all. Blocks: params, sensor, c, q0. No robust
-    kernel (its minimum over w_i is not linear)."""
-    if batch.robust is not None:
-        raise ValueError("wrench_profile_residuals: no robust kernel")
+    best ``w_i`` (:class:`_Profile`; a robust kernel of the batch on the n torque rows),
+    K (n + 6) in all. Blocks: params, sensor, c, q0."""
     q0 = np.asarray(q0, dtype=float)
     n, K = arm.n, len(batch.tau)
     J = kin.geometric_jacobian(arm, q0[None, :], sensor2base)[0]            # (6, n)
@@ -222,20 +318,18 @@ def wrench_profile_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobi
     A = np.concatenate([-J.T / batch.torque_sigma, np.diag(1.0 / sw)], axis=0)
     b = np.concatenate([(batch.tau - c[None, :]) / batch.torque_sigma, -batch.wrench / sw],
                        axis=1)                                             # (K, n + 6)
-    P = _projector(A)
-    r = (b @ P).reshape(-1)
+    profile = _Profile(b, A, batch.robust, batch.robust_k, n)
+    r = profile.residual.reshape(-1)
     if not jacobians:
         return r
-    w = -np.linalg.lstsq(A, b.T, rcond=None)[0].T                           # (K, 6)
-    torques = replace(batch, whitener=np.eye(n) / batch.torque_sigma)
+    w = profile.x                                                           # (K, 6)
+    torques = replace(batch, whitener=np.eye(n) / batch.torque_sigma, robust=None)
     _, blocks = wrench_residuals(arm, torques, q0, sensor2base, c, wrench=w,
                                  wrench_jacobian=False)
-
-    def projected(B):            # torque rows (K n, p); the measured wrenches' rows are 0
-        B = B.reshape(K, n, -1)
-        return (P @ np.concatenate([B, np.zeros((K, 6, B.shape[2]))], axis=1)).reshape(
-            K * (n + 6), -1)
-    return r, [projected(B) for B in blocks]
+    # torque rows (K n, p); the measured wrenches' rows do not depend on them
+    return r, [profile.project(np.concatenate([B.reshape(K, n, -1),
+                                               np.zeros((K, 6, B.shape[1]))], axis=1))
+               for B in blocks]
 
 
 def make_wrench_profile_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key,
@@ -358,22 +452,20 @@ def span_lam_matrix(J: np.ndarray, batch: WrenchBatch) -> np.ndarray:
 
 def span_profile_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, w0, jacobians=True):
     """:func:`span_residuals` with the trials' ``lam_i`` profiled out (variable projection,
-    above; A: :func:`span_lam_matrix`). Blocks: params, sensor, c, q0, w0. No robust
-    kernel."""
-    if batch.robust is not None:
-        raise ValueError("span_profile_residuals: no robust kernel (use span_residuals)")
+    :class:`_Profile`; A: :func:`span_lam_matrix`; a robust kernel of the batch on each
+    trial's n + 6 rows). Blocks: params, sensor, c, q0, w0."""
     n, K = arm.n, len(batch.tau)
     J = kin.geometric_jacobian(arm, np.asarray(q0, dtype=float)[None, :], sensor2base)[0]
-    A = span_lam_matrix(J, batch)
-    P = _projector(A)
-    b = span_residuals(arm, batch, q0, sensor2base, c, w0, np.zeros((K, n)),
+    plain = replace(batch, robust=None)
+    b = span_residuals(arm, plain, q0, sensor2base, c, w0, np.zeros((K, n)),
                        jacobians=False).reshape(K, n + 6)
-    r = (b @ P).reshape(-1)                                         # P symmetric
+    profile = _Profile(b, span_lam_matrix(J, batch), batch.robust, batch.robust_k, n + 6)
+    r = profile.residual.reshape(-1)
     if not jacobians:
         return r
-    lam = -np.linalg.lstsq(A, b.T, rcond=None)[0].T                 # (K, n)
-    _, blocks = span_residuals(arm, batch, q0, sensor2base, c, w0, lam, lam_jacobian=False)
-    return r, [(P @ B.reshape(K, n + 6, -1)).reshape(K * (n + 6), -1) for B in blocks]
+    _, blocks = span_residuals(arm, plain, q0, sensor2base, c, w0, profile.x,
+                               lam_jacobian=False)
+    return r, [profile.project(B.reshape(K, n + 6, -1)) for B in blocks]
 
 
 def make_span_factor(layout: ParamLayout, batch: WrenchBatch, dh_keys, sensor_key, c_key,
