@@ -13,6 +13,15 @@ def tested_noise(fit: dict) -> str:
     return "the scaled noise" if fit.get("noise_scale") else "the stated noise"
 
 
+def robust_caveat(fit: dict) -> str | None:
+    """With a robust kernel, why fit.yaml's ``chi2`` (twice the robust cost) is no test of
+    the noise; None without one."""
+    if not fit.get("robust"):
+        return None
+    return (f"no chi-square test (the {fit['robust']} kernel shrinks the large residuals; "
+            f"fit without --robust to test the noise)")
+
+
 def _fmt_len(v_m: float, units: Units) -> str:
     return f"{v_m / units.length_scale:.4g} {units.length}"
 
@@ -78,12 +87,17 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     if not fit["dof"] > 0:
         verdict = ("not testable: no degrees of freedom left (as many parameters as "
                    "measurements; add poses)")
+    elif robust_caveat(fit):
+        verdict = robust_caveat(fit)
     elif 0.001 < fit["p_value"] < 0.999:
         verdict = f"consistent with {noise}"
     else:
         verdict = f"INCONSISTENT with {noise} (check sensors.yaml or outliers)"
-    lines.append(f"  chi-square {fit['chi2']:.1f} on {fit['dof']} dof (p = {fit['p_value']:.3g}): "
-                 f"{verdict}")
+    if robust_caveat(fit):
+        lines.append(f"  2 x robust cost {fit['chi2']:.1f} on {fit['dof']} dof: {verdict}")
+    else:
+        lines.append(f"  chi-square {fit['chi2']:.1f} on {fit['dof']} dof "
+                     f"(p = {fit['p_value']:.3g}): {verdict}")
     secs = fit["seconds"]
     phases = f"optimize {secs['optimize']:.2f} s, covariance {secs['covariance']:.2f} s"
     if "reweighting" in secs:

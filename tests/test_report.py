@@ -292,3 +292,19 @@ def test_predictive_variance_is_reported_when_fit_yaml_has_it(puma_mm, tmp_path)
     j = read_yaml(D / "arm.yaml")["joints"][2]["name"]
     assert "Calibrated joint ranges" in html
     assert f"<td>{raw[j].min():.4g}</td><td>{raw[j].max():.4g}</td>" in html
+
+
+def test_a_robust_fit_is_not_called_consistent(sarcos, tmp_path, capsys):
+    """With --robust, fit.yaml's chi2 is twice the robust cost: the summary and the report
+    say it is no test of the noise, instead of a chi-square verdict."""
+    D, _ = sarcos
+    R = tmp_path / "R"
+    assert main(["calibrate", str(D), "--out", str(R), "--robust", "cauchy"]) == 0
+    text = capsys.readouterr().out
+    assert "2 x robust cost" in text and "no chi-square test (the cauchy kernel" in text
+    assert "consistent with" not in text and "INCONSISTENT" not in text
+    out = tmp_path / "report.html"
+    assert main(["report", str(R), "--dataset", str(D), "--out", str(out)]) == 0
+    html = out.read_text(encoding="utf-8")
+    assert "Twice the robust cost" in html and "no chi-square test" in html
+    assert "consistent with the stated noise" not in html

@@ -251,8 +251,12 @@ def fig_chi_square(data):
     p = fit.get("p_value")
     if p is None:                                   # fit.yaml may leave it out or null
         p = float(dist.sf(chi2))
-    ax.axvline(chi2, color=BAD if not (0.001 < p < 0.999) else AFTER, lw=2,
-               label=f"observed {chi2:.1f} (p = {p:.3g})")
+    if fit.get("robust"):                           # twice the robust cost: no test
+        ax.axvline(chi2, color="gray", lw=2,
+                   label=f"2 x robust cost {chi2:.1f} (not a χ² test)")
+    else:
+        ax.axvline(chi2, color=BAD if not (0.001 < p < 0.999) else AFTER, lw=2,
+                   label=f"observed {chi2:.1f} (p = {p:.3g})")
     ax.set_xlabel("χ² of the fit", fontsize=8)
     ax.set_yticks([])
     ax.tick_params(labelsize=7)

@@ -15,7 +15,7 @@ from datetime import datetime, timezone
 import numpy as np
 
 from probcal.report.figures import figure_by_name
-from probcal.summary import tested_noise
+from probcal.summary import robust_caveat, tested_noise
 
 CSS = """
 :root { --ink: #1d2430; --muted: #5d6778; --line: #dde2ea; --accent: #1f6fb4;
@@ -165,9 +165,15 @@ def _cards(data) -> str:
     fit = data.fit
     cards = []
     if "chi2" in fit and "dof" in fit:
-        text, cls = _verdict(fit.get("p_value"), tested_noise(fit))
-        cards.append(("χ² test", f"{_num(fit['chi2'], '.1f')} / {fit['dof']} dof",
-                      f'p = {_num(fit.get("p_value"), ".3g")}: <span class="{cls}">{_e(text)}</span>'))
+        caveat = robust_caveat(fit)
+        if caveat:
+            cards.append(("2 × robust cost", f"{_num(fit['chi2'], '.1f')} / {fit['dof']} dof",
+                          _e(caveat)))
+        else:
+            text, cls = _verdict(fit.get("p_value"), tested_noise(fit))
+            cards.append(("χ² test", f"{_num(fit['chi2'], '.1f')} / {fit['dof']} dof",
+                          f'p = {_num(fit.get("p_value"), ".3g")}: '
+                          f'<span class="{cls}">{_e(text)}</span>'))
     b = (fit.get("position_rms_before") or {}).get("open-loop")
     a = (fit.get("position_rms_after") or {}).get("open-loop")
     if a is not None and b is not None:
@@ -212,11 +218,19 @@ def _fit_section(data, figures) -> str:
     if isinstance(fit.get("wrench_span"), str):
         out.append(f"<p>JMM wrench span {_e(fit['wrench_span'])} (fit.yaml "
                    f"<code>wrench_span</code>).</p>")
-    out.append(f"<p>χ² = {_num(fit['chi2'], '.2f')} on {fit.get('dof')} degrees of freedom, "
-               f"p = {_num(fit.get('p_value'), '.3g')}: <b class=\"{cls}\">{_e(text)}</b>. "
-               "The χ² sums every whitened residual squared (measurements, joint-reading "
-               "priors and any DH prior); under the stated sensor noise it follows a χ² "
-               "distribution with the degrees of freedom shown.</p>")
+    if robust_caveat(fit):
+        out.append(f"<p>Twice the robust cost = {_num(fit['chi2'], '.2f')} on "
+                   f"{fit.get('dof')} degrees of freedom: <b>{_e(robust_caveat(fit))}</b>. "
+                   "It sums every kernel-scaled residual squared; the kernel makes it "
+                   "smaller than the χ² of the same residuals, so it does not follow a χ² "
+                   "distribution and its p-value in fit.yaml means nothing.</p>")
+    else:
+        out.append(f"<p>χ² = {_num(fit['chi2'], '.2f')} on {fit.get('dof')} degrees of "
+                   f"freedom, p = {_num(fit.get('p_value'), '.3g')}: "
+                   f"<b class=\"{cls}\">{_e(text)}</b>. The χ² sums every whitened residual "
+                   "squared (measurements, joint-reading priors and any DH prior); under the "
+                   "stated sensor noise it follows a χ² distribution with the degrees of "
+                   "freedom shown.</p>")
     before = fit.get("chi2_measurements_before") or {}
     after = fit.get("chi2_measurements_after") or {}
     rows_pm = fit.get("rows_per_method") or {}
