@@ -61,7 +61,7 @@ RESULT_FILES = ("arm.yaml", "frames.yaml", "parameters.csv", "covariance.csv",
 FIT_COLUMNS = ["methods", "chi2", "dof", "p_value", "n_estimated", "n_held", "seconds"]
 SCORE_COLUMNS = ["nees", "nees_dof", "within_1sigma", "within_2sigma", "psi_l", "psi_a"]
 CALIBRATE_COLUMNS = ["dataset", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS, "source",
-                     "model", "deflection"]
+                     "model", "deflection", "validation", "validation_rmse"]
 SIMULATE_BASE_COLUMNS = ["seed", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS]
 
 
@@ -210,14 +210,15 @@ def is_complete_result(path: str | Path) -> bool:
 
 def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=None,
                       robust_k=None, max_iterations: int = 100,
-                      choices: dict | None = None) -> dict:
+                      choices: dict | None = None, validation: str | None = None) -> dict:
     """Load, calibrate, write (when ``out``) and score one dataset: a summary row.
 
     ``choices``: the command line's texts of the modelling choices (:func:`choice_texts`),
-    read in this dataset's units and made by cross-validation on it
-    (:func:`probcal.choices.calibrate_with`). Never raises: a failure is a row with status
-    ``error`` and a one-line message. NEES and psi are filled when the dataset has
-    ``truth/arm.yaml``.
+    read in this dataset's units and made on the ``validation`` dataset when given, else
+    by cross-validation on it (:func:`probcal.choices.calibrate_with`); with
+    ``validation`` the row has the final fit's RMS marker error there
+    (``validation_rmse``, mm). Never raises: a failure is a row with status ``error`` and
+    a one-line message. NEES and psi are filled when the dataset has ``truth/arm.yaml``.
     """
     from probcal.analysis.consistency import comparable_truth, trial_scores
     from probcal.choices import calibrate_with
@@ -226,13 +227,18 @@ def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=Non
 
     t0 = time.perf_counter()
     row = {"dataset": Path(dataset).name, "source": str(dataset),
-           "methods": "+".join(methods) if methods else None}
+           "methods": "+".join(methods) if methods else None, "validation": validation}
     try:
         ds = load(dataset)
+        valid = None if validation is None else load(validation)
         outcome = calibrate_with(ds, read_choices(choices or {}, ds.arm.units), methods,
-                                 robust=robust, robust_k=robust_k,
+                                 validation=valid, robust=robust, robust_k=robust_k,
                                  max_iterations=max_iterations)
         result = outcome.result
+        if valid is not None:
+            from probcal.selection import validation_score
+            score = result.fit.get("validation") or validation_score(result, valid)
+            row["validation_rmse"] = score["position_rmse"] * ds.arm.units.length_scale * 1e3
         if out is not None:
             write_result(result, out)
         row.update(_fit_fields(result))
@@ -260,10 +266,11 @@ CHOICE_TEXTS = {"model": "full", "prior": None, "joint_sigma": None, "deflection
                 "gravity": None, "folds": None, "predictive_cv": False}
 
 
-def choice_texts(**given) -> dict:
+def choice_texts(validation: bool = False, **given) -> dict:
     """The choices that differ from :data:`CHOICE_TEXTS`' defaults (what batch.yaml
     records), their syntax and combination checked now, not once per dataset (a bare
-    number's unit is each dataset's)."""
+    number's unit is each dataset's). ``validation``: the choices will be made on
+    validation datasets (then --folds serves only --predictive-cv)."""
     unknown = sorted(set(given) - set(CHOICE_TEXTS))
     if unknown:
         raise ProbcalError(None, f"unknown choices {unknown} (known: "
@@ -276,7 +283,7 @@ def choice_texts(**given) -> dict:
     choices = read_choices(out, SI)
     choices.check()
     if "folds" in out:
-        choices.check_folds(out["folds"])
+        choices.check_folds(out["folds"], validation=validation)
         if out["folds"] < 2:
             raise ProbcalError(None, f"--folds must be at least 2, got {out['folds']}")
         if out["folds"] == 5:
@@ -684,6 +691,29 @@ def _auto_chunk(n: int, workers: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------
+def validation_paths(pattern: str, names: dict[str, Path]) -> dict[str, Path]:
+    """name -> absolute path of its validation dataset: ``pattern`` with ``{dataset}``
+    replaced by the dataset folder's path and ``{name}`` by its name (a pattern with
+    neither: one validation dataset for all). ProbcalError for an unknown placeholder, a
+    folder that does not exist, or a dataset that would validate itself."""
+    out = {}
+    for name, path in names.items():
+        try:
+            text = pattern.format(dataset=str(path), name=name)
+        except (KeyError, IndexError, ValueError) as e:
+            raise ProbcalError(None, f"--validation {pattern!r}: use {{dataset}} (the "
+                                     f"dataset's path) or {{name}} (its folder name), "
+                                     f"not {e}") from None
+        v = Path(os.path.abspath(text))
+        if v == path:
+            raise ProbcalError(path, f"--validation {pattern!r} names the dataset itself")
+        if not v.is_dir():
+            raise ProbcalError(v, f"validation dataset folder does not exist (--validation "
+                                  f"{pattern!r} for {name})")
+        out[name] = v
+    return out
+
+
 def dataset_names(datasets: Sequence[str | Path]) -> dict[str, Path]:
     """name (the folder's name) -> absolute path; ProbcalError if two share a name."""
     out: dict[str, Path] = {}
@@ -704,14 +734,15 @@ def dataset_names(datasets: Sequence[str | Path]) -> dict[str, Path]:
 def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=None,
                     robust: str | None = None, robust_k: float | None = None,
                     max_iterations: int = 100, choices: dict | None = None,
-                    scheduler: str | None = None,
+                    validation: str | None = None, scheduler: str | None = None,
                     workers: int | None = None, chunk: int | None = 1,
                     retry_errors: bool = True, progress: bool = True) -> BatchReport:
     """Calibrate every dataset folder into ``out/<folder name>``; summary in
     ``out/summary.csv`` (columns :data:`CALIBRATE_COLUMNS`). ``choices``: the modelling
     choices as the command line's texts (keys of :data:`CHOICE_TEXTS`: model, prior,
     joint_sigma, deflection, gravity, folds, predictive_cv), each made on every dataset
-    by cross-validation over its poses. See the module doc."""
+    by cross-validation over its poses, or on its ``validation`` dataset: a pattern
+    (:func:`validation_paths`, e.g. ``"{dataset}-holdout"``). See the module doc."""
     out = Path(out)
     names = dataset_names(datasets)
     missing = [p for p in names.values() if not p.exists()]
@@ -724,16 +755,20 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     if unknown:                      # before the folder records them as its settings
         raise ProbcalError(None, f"unknown method {', '.join(map(repr, unknown))} (use any "
                                  f"of {', '.join(METHODS)})")
-    choices = choice_texts(**(choices or {}))
+    choices = choice_texts(validation=validation is not None, **(choices or {}))
+    valid = {} if validation is None else validation_paths(validation, names)
     settings = {"methods": methods, "robust": robust, "robust_k": robust_k,
                 "max_iterations": int(max_iterations)}
     if choices:                      # absent when none: older batch folders still match
         settings["choices"] = choices
+    if validation is not None:       # likewise
+        settings["validation"] = validation
     kwargs = {"methods": methods, "robust": robust, "robust_k": robust_k,
               "max_iterations": int(max_iterations), "choices": choices}
 
     def todo(name):
-        return str(names[name]), {"out": str((out / name).resolve()), **kwargs}
+        v = {"validation": str(valid[name])} if name in valid else {}
+        return str(names[name]), {"out": str((out / name).resolve()), **kwargs, **v}
 
     def complete(name, row):
         source = row.get("source")

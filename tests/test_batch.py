@@ -523,8 +523,8 @@ def test_an_absolute_prior_is_recorded_in_fit_yaml_and_the_summary(tmp_path):
 
 def test_docs_list_the_summary_columns():
     """docs/batch.md's table names every batch calibrate column, in order; the simulate
-    summary is the calibrate one with seed for dataset and without source, model and
-    deflection, as the page says."""
+    summary is the calibrate one with seed for dataset and without source, model,
+    deflection and validation columns, as the page says."""
     import re
     from pathlib import Path
     from probcal.batch import SIMULATE_BASE_COLUMNS
@@ -534,4 +534,54 @@ def test_docs_list_the_summary_columns():
                   for n in re.findall(r"`([a-z_0-9]+)`", row)]
     assert documented == CALIBRATE_COLUMNS
     assert SIMULATE_BASE_COLUMNS == ["seed"] + [c for c in CALIBRATE_COLUMNS[1:]
-                                               if c not in ("source", "model", "deflection")]
+                                               if c not in ("source", "model", "deflection",
+                                                            "validation", "validation_rmse")]
+
+
+def test_batch_makes_the_choices_on_each_datasets_validation_data(tmp_path, capsys):
+    """--validation PATTERN: every dataset chooses on its own validation dataset, as
+    `probcal calibrate --validation` would, and the summary scores the fit there; bad
+    patterns are refused before anything runs."""
+    from probcal.choices import Choices, calibrate_with
+    from probcal.dataset import load
+    from probcal.results import load_result
+    from probcal.selection import validation_score
+    arm = builtin_arm("sarcos5")
+    data = []
+    for k in range(2):
+        write(simulate(arm, ["open-loop"], "ideal", k, poses=30), tmp_path / f"ds{k}")
+        write(simulate(arm, ["open-loop"], "ideal", 50 + k, poses=20), tmp_path / f"ds{k}-v")
+        data.append(tmp_path / f"ds{k}")
+    out = tmp_path / "R"
+    rep = batch_calibrate(data, out, workers=0, progress=False, choices={"model": "auto"},
+                          validation="{dataset}-v")
+    assert (rep.ok, rep.errors) == (2, 0)
+    df = rows_of(out).set_index("dataset")
+    for path in data:
+        valid = load(f"{path}-v")
+        direct = calibrate_with(load(path), Choices(model="auto"), validation=valid).result
+        batch = load_result(out / path.name)
+        assert batch["fit"]["model_selection"]["criterion"] == "validation"
+        assert df.loc[path.name, "model"] == direct.fit["model"]["label"]
+        assert batch["arm"].params == pytest.approx(direct.arm.params, abs=1e-12)
+        assert df.loc[path.name, "validation"] == str(tmp_path / f"{path.name}-v")
+        want = validation_score(direct, valid)["position_rmse"] * 1e3       # m -> mm
+        assert float(df.loc[path.name, "validation_rmse"]) == pytest.approx(want, rel=1e-9)
+    assert "validation: '{dataset}-v'" in (out / "batch.yaml").read_text()
+    # refused, one line, before a folder is made
+    for pattern, why in (("{dataset}-nope", "validation dataset folder does not exist"),
+                         ("{dataset}", "names the dataset itself"),
+                         ("{path}-v", "use {dataset}")):
+        assert main(["batch", "calibrate", *map(str, data), "--out", str(tmp_path / "X"),
+                     "--workers", "0", "--validation", pattern]) == 2
+        err = capsys.readouterr().err
+        assert why in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "X").exists()
+    assert main(["batch", "calibrate", *map(str, data), "--out", str(tmp_path / "X"),
+                 "--workers", "0", "--validation", "{dataset}-v", "--model", "auto",
+                 "--folds", "3"]) == 2
+    assert "--folds has no effect" in capsys.readouterr().err
+    # a resume with another pattern is another batch
+    assert main(["batch", "calibrate", *map(str, data), "--out", str(out), "--workers", "0",
+                 "--model", "auto", "--validation", f"{tmp_path}/{{name}}-v"]) == 2
+    assert "other settings" in capsys.readouterr().err

@@ -69,9 +69,9 @@ def register(sub) -> None:
     c.add_argument("datasets", nargs="+", metavar="DATASET", help="dataset folders (docs/format.md)")
     c.add_argument("--methods", help="comma-separated subset of open-loop,cpa,jmm "
                                      "(default: all present in each dataset)")
-    m = c.add_argument_group("modelling choices (as probcal calibrate; each made by "
-                             "cross-validation over every dataset's own poses, bare numbers "
-                             "in its units)")
+    m = c.add_argument_group("modelling choices (as probcal calibrate; each made on every "
+                             "dataset's --validation dataset, or by cross-validation over its "
+                             "own poses; bare numbers in its units)")
     m.add_argument("--model", choices=["auto", "frames", "offsets", "flange", "full", "prior"],
                    default="full", help="DH parameters to estimate (default full)")
     m.add_argument("--prior", metavar="LENGTH,ANGLE",
@@ -81,6 +81,11 @@ def register(sub) -> None:
     m.add_argument("--deflection", metavar="JOINTS|auto",
                    help="joints whose compliance and backlash to estimate, or auto")
     m.add_argument("--gravity", metavar="X,Y,Z", help="gravity in frame 0 for --deflection")
+    m.add_argument("--validation", metavar="PATTERN",
+                   help="each dataset's validation dataset, to make the auto choices on "
+                        "and to score the fit on (summary validation_rmse): {dataset} is "
+                        "the dataset's path, {name} its folder name, e.g. "
+                        "'{dataset}-holdout' (default: cross-validation over its poses)")
     m.add_argument("--folds", type=int, help="cross-validation folds (default 5)")
     m.add_argument("--predictive-cv", action="store_true",
                    help="also measure the predictive variance factor by cross-validation")
@@ -136,7 +141,7 @@ def run_calibrate(args) -> int:
                "predictive_cv": args.predictive_cv}
     report = batch_calibrate(args.datasets, args.out, methods=methods, robust=args.robust,
                              robust_k=args.robust_k, max_iterations=args.max_iterations,
-                             choices=choices,
+                             choices=choices, validation=args.validation,
                              scheduler=args.scheduler, workers=args.workers,
                              chunk=args.chunk or 1, retry_errors=not args.keep_errors,
                              progress=not args.quiet)
