@@ -613,10 +613,12 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
         _remove_leftovers(out)
         log = SummaryLog(out / SUMMARY, columns)
         rows = log.open()
+        asked = set(keys)                # rows of datasets not asked for now are kept as is
         done = {k for k, r in rows.items()
-                if (r["status"] == "ok" or (r["status"] == "error" and not retry_errors))
+                if k in asked and (r["status"] == "ok" or (r["status"] == "error"
+                                                           and not retry_errors))
                 and complete(k, r)}
-        kept = [r for k, r in rows.items() if k in done or k not in set(keys)]
+        kept = [r for k, r in rows.items() if k in done or k not in asked]
         run_keys = [k for k in keys if k not in done]
 
         def settle():
@@ -700,12 +702,12 @@ def validation_paths(pattern: str, names: dict[str, Path]) -> dict[str, Path]:
     for name, path in names.items():
         try:
             text = pattern.format(dataset=str(path), name=name)
-        except (KeyError, IndexError, ValueError) as e:
+        except (KeyError, IndexError, ValueError, AttributeError) as e:
             raise ProbcalError(None, f"--validation {pattern!r}: use {{dataset}} (the "
                                      f"dataset's path) or {{name}} (its folder name), "
-                                     f"not {e}") from None
+                                     f"nothing else ({e})") from None
         v = Path(os.path.abspath(text))
-        if v == path:
+        if v.resolve() == path.resolve():
             raise ProbcalError(path, f"--validation {pattern!r} names the dataset itself")
         if not v.is_dir():
             raise ProbcalError(v, f"validation dataset folder does not exist (--validation "

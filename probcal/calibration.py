@@ -98,9 +98,10 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         init = _initial_values(dataset, meas)
         if start is not None:
             init = _warm(init, start, dataset.arm, hold)
-    if deflection:
-        meas.deflection = _deflection_model(dataset, meas, init, deflection, gravity, start)
     prior = prior_vector(dataset.arm, dh_prior_sigma)
+    if deflection:
+        meas.deflection = _deflection_model(dataset, meas, init, deflection, gravity, start,
+                                            _pinned_offsets(dataset.arm, hold, prior))
     kwargs = dict(nominal_frames={"trackers": dataset.frames.trackers,
                                   "markers": dataset.frames.markers,
                                   "ft_sensor": dataset.frames.ft_sensor},
@@ -123,11 +124,23 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     return result
 
 
-def starting_deflection(dataset, meas, init, joints: tuple, gravity=None):
+def _pinned_offsets(arm, hold, prior) -> set:
+    """Joints whose ``theta_offset`` is held at nominal or pulled to it by a prior: for
+    them the deflection's reference would not be a mere reparametrization (it would move
+    what 'nominal' means, from the arm at no deflection to the arm at the mean one)."""
+    out = set()
+    for j, joint in enumerate(arm.joints):
+        k = arm.param_names.index(f"{joint.name}.theta_offset")
+        if (hold is not None and hold[k]) or (prior is not None and np.isfinite(prior[k])):
+            out.add(j)
+    return out
+
+
+def starting_deflection(dataset, meas, init, joints: tuple, gravity=None, pinned=()):
     """(Deflection of the joint indices ``joints`` with the load at the starting markers'
-    centroid and its reference at the open-loop poses' means, its regressor D over those
-    poses at the starting arm); a CalibrationError when the measurements have no open-loop
-    poses."""
+    centroid and its reference at the open-loop poses' means, except for the ``pinned``
+    joints (:func:`_pinned_offsets`), its regressor D over those poses at the starting
+    arm); a CalibrationError when the measurements have no open-loop poses."""
     if not meas.pose_batches:
         raise CalibrationError(dataset.path, "--deflection moves the joint angles of the "
                                              "open-loop poses: it needs the open-loop method"
@@ -137,7 +150,7 @@ def starting_deflection(dataset, meas, init, joints: tuple, gravity=None):
     model = Deflection(joints=joints, load_point=np.mean(points, axis=0),
                        gravity=DOWN if gravity is None else gravity)
     q = pose_readings(meas)
-    model = model.centred(init.arm, q)
+    model = model.centred(init.arm, q, skip=pinned)
     return model, model.regressor(init.arm, q)
 
 
@@ -148,17 +161,18 @@ def pose_readings(meas) -> np.ndarray:
     return np.vstack([b.q for _, _, b, _ in meas.pose_batches])
 
 
-def _deflection_model(dataset, meas, init, joints, gravity, start):
+def _deflection_model(dataset, meas, init, joints, gravity, start, pinned=()):
     """The Deflection of ``joints`` (names) at the load point of the starting markers, its
     terms the poses cannot determine held at 0, or a CalibrationError naming a joint none
     of whose terms they determine."""
     file = None if dataset.path is None else dataset.path / "poses.csv"
     idx = deflection_joints(dataset.arm, joints, file=dataset.path)
-    model, D = starting_deflection(dataset, meas, init, idx, gravity)
+    model, D = starting_deflection(dataset, meas, init, idx, gravity, pinned)
     model = with_determined_terms(model, init.arm, D, file)
     old = getattr(start, "deflection", None) if start is not None else None
     if old is not None and old.joints == model.joints and \
-            np.allclose(old.gravity, model.gravity) and np.array_equal(old.free, model.free):
+            np.allclose(old.gravity, model.gravity) and np.array_equal(old.free, model.free) \
+            and np.array_equal(old.reference != 0, model.reference != 0):
         return old            # a warm start: the same load point, from its values
     return model
 

@@ -477,6 +477,10 @@ def validation_score(result: Result, validation: Dataset) -> dict:
     where = f"{validation.path or 'validation'}/poses.csv"
     if validation.poses is None:
         raise CalibrationError(validation.path, "the validation dataset has no poses.csv")
+    differ = joints_differ(result.nominal_arm, validation.arm)
+    if differ:
+        raise CalibrationError(validation.path, f"the validation arm is not the training "
+                                                f"arm: {differ}")
     e = position_errors(result, validation.poses, where)
     return {"dataset": str(validation.path or "validation"), "rows": int(len(e)),
             "position_rmse": _rmse(e) / units.length_scale, "length_unit": units.length}

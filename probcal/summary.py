@@ -82,7 +82,9 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
         lines.append(f"  JMM wrench span {fit['wrench_span']}")
     if fit.get("noise_scale"):
         scaled = ", ".join(f"{m} x{k:.3g}" for m, k in fit["noise_scale"].items())
-        lines.append(f"  stated noise scaled where the residuals were inconsistent with it: {scaled}")
+        why = ("its share of the robust cost was too large for it (a guide, not a test)"
+               if fit.get("robust") else "the residuals were inconsistent with it")
+        lines.append(f"  stated noise scaled where {why}: {scaled}")
     noise = tested_noise(fit)
     if not fit["dof"] > 0:
         verdict = ("not testable: no degrees of freedom left (as many parameters as "

@@ -585,3 +585,28 @@ def test_batch_makes_the_choices_on_each_datasets_validation_data(tmp_path, caps
     assert main(["batch", "calibrate", *map(str, data), "--out", str(out), "--workers", "0",
                  "--model", "auto", "--validation", f"{tmp_path}/{{name}}-v"]) == 2
     assert "other settings" in capsys.readouterr().err
+
+
+def test_a_resume_with_fewer_datasets_keeps_the_others_rows(tmp_path):
+    data = make_datasets(tmp_path, 2, poses=30)
+    out = tmp_path / "R"
+    assert batch_calibrate(data, out, workers=0, progress=False).ok == 2
+    rep = batch_calibrate(data[:1], out, workers=0, progress=False)     # crashed before
+    assert rep.errors == 0 and rep.failed == 0
+    assert sorted(rows_of(out)["dataset"]) == ["ds0", "ds1"]
+
+
+def test_a_validation_dataset_of_another_arm_is_an_error_row(tmp_path):
+    """Without an auto choice the validation data are only scored; they must still be of
+    the training arm (a puma560 set scored a sarcos5 fit at a metre before)."""
+    data = make_datasets(tmp_path, 1, poses=30)
+    write(simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 3, poses=20),
+          tmp_path / "ds0-v")
+    rep = batch_calibrate(data, tmp_path / "R", workers=0, progress=False,
+                          validation="{dataset}-v")
+    assert (rep.ok, rep.errors) == (0, 1)
+    row = rows_of(tmp_path / "R").iloc[0]
+    assert "the validation arm is not the training arm" in row["error"]
+    with pytest.raises(ProbcalError, match="nothing else"):
+        batch_calibrate(data, tmp_path / "R2", workers=0, progress=False,
+                        validation="{dataset.parent}")

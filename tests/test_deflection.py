@@ -461,3 +461,18 @@ def test_auto_deflection_with_auto_model_chooses_them_again_together():
     scores = trial_scores(result.parameters, result.covariance,
                           comparable_truth(ds, result.deflection), result.arm)
     assert scores["nees"] < 3 * scores["nees_dof"], scores
+
+
+def test_the_reference_is_left_out_where_it_would_move_the_nominal():
+    """A deflecting joint whose offset is held at nominal, or pulled to it by a tolerance
+    prior, keeps no reference: there 'nominal' stays the arm at no deflection (CAD, a
+    simulator's truth), as in earlier versions; a free offset gets one."""
+    ds = simulated(np.random.default_rng(5), 40, C_TRUE, B_TRUE)
+    free = calibrate(ds, deflection=["j2", "j3"]).deflection.reference
+    assert np.all(free != 0)
+    hold = np.zeros(PUMA.n_params, dtype=bool)
+    hold[PUMA.param_names.index("j2.theta_offset")] = True
+    held = calibrate(ds, deflection=["j2", "j3"], hold=hold).deflection.reference
+    assert np.all(held[:2] == 0) and np.all(held[2:] != 0)
+    prior = calibrate(ds, deflection=["j2", "j3"], dh_prior_sigma=(1e-3, 1e-3))
+    assert not prior.deflection.reference.any()

@@ -22,7 +22,10 @@ joint j (1-based, axis z_{j-1} through o_{j-1}, frame 0 coordinates) the link an
   the arm alone (arm.yaml without deflection.yaml) is the arm at the fitted poses' mean
   deflection rather than at none, a sensible rigid model for a reader who ignores the
   deflection. A model without a reference (a simulator's truth, an older
-  deflection.yaml) has zeros and ``q' = q``.
+  deflection.yaml) has zeros and ``q' = q``, and so has a joint whose offset the
+  calibration holds at nominal or pulls to it by a prior: there the reference would change
+  what 'nominal' means (the arm at no deflection, as CAD and a simulator's truth give it),
+  not only the parametrization.
 
 Both enter the kinematics only through the joint readings and linearly: ``q_link = q +
 D(q) e`` with ``e`` the deflection parameters (per modelled joint: compliance, then
@@ -119,14 +122,14 @@ class Deflection:
         (``compliance * mean_moment + backlash * mean_tanh``; 0 for other joints)."""
         return self._spread(n, self.reference) @ self.values
 
-    def centred(self, arm: Arm, q) -> "Deflection":
+    def centred(self, arm: Arm, q, skip=()) -> "Deflection":
         """This model, taken to have no reference (``arm``'s offsets relative to none),
         with its reference at the means of its regressor's columns over the readings
-        ``q`` (N, n): the poses about to be fitted."""
+        ``q`` (N, n), the poses about to be fitted; 0 for the joints in ``skip``."""
         cols = self._columns(arm, np.atleast_2d(np.asarray(q, dtype=float)))
         return replace(self, reference=np.array(
-            [cols[:, j, 2 * i + t].mean() for i, j in enumerate(self.joints)
-             for t in range(len(TERMS))]))
+            [0.0 if j in skip else cols[:, j, 2 * i + t].mean()
+             for i, j in enumerate(self.joints) for t in range(len(TERMS))]))
 
     def joint_shift(self, n: int, other: "Deflection") -> np.ndarray:
         """(n,) what to add to ``theta_offset`` to express this model's arm in ``other``'s

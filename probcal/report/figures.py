@@ -285,7 +285,8 @@ def fig_singular_values(data):
 # name, title, caption, function; page order
 FIGURES = (
     ("chi_square", "Chi-square test",
-     "The χ² of the fit against its distribution if the stated sensor noise were right.",
+     "The χ² of the fit against its distribution if the stated sensor noise were right "
+     "(with a robust kernel, twice the robust cost, shown for scale only: no test).",
      fig_chi_square),
     ("parameter_changes", "Change of each estimated DH parameter",
      "Estimate − nominal with ±2σ bars, in the result's length and angle units; a bar "

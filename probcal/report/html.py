@@ -123,6 +123,13 @@ def _noise_scale_text(fit) -> str:
     if not isinstance(scale, dict) or not scale:
         return ""
     parts = ", ".join(f"{_e(m)} ×{_num(k, '.3g')}" for m, k in scale.items())
+    if fit.get("robust"):
+        return ("<p>Fusing several methods, probcal scaled the stated noise of each method "
+                f"whose share of the robust cost was too large for it ({parts}; fit.yaml "
+                "<code>noise_scale</code>; <code>calibrate --no-reweight</code> keeps the "
+                "stated noise). With the kernel this is a guide, not a test: the kernel "
+                "shrinks the large residuals, so the factors come out smaller than without "
+                "it.</p>")
     return ("<p>Fusing several methods, probcal scaled the stated noise of each method whose "
             f"residuals were inconsistent with it ({parts}; fit.yaml <code>noise_scale</code>; "
             "<code>calibrate --no-reweight</code> keeps the stated noise), so the test below "
@@ -208,7 +215,9 @@ def _cards(data) -> str:
 
 def _fit_section(data, figures) -> str:
     fit = data.fit
-    out = ['<section id="fit"><h2>Chi-square test of the fit</h2>']
+    out = ['<section id="fit"><h2>' + ("Robust cost of the fit (no chi-square test)"
+                                        if fit.get("robust") else "Chi-square test of the fit")
+           + '</h2>']
     if fit.get("chi2") is None:
         out.append("<p>The result folder has no fit.yaml: no test available.</p></section>"
                    if not fit else "<p>fit.yaml gives no χ²: no test available.</p></section>")
