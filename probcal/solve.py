@@ -335,6 +335,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         "position_rms_before": rms_before,
         "position_rms_after": rms_after,
         "iterations": int(iterations),
+        # LM ran out of iterations: the estimate may not be the minimum
+        "iteration_limit": bool(optimizer.iterations() >= max_iterations),
         "robust": robust,
         "robust_k": robust_k,
         "combined": aliased,

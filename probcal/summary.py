@@ -105,6 +105,9 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     if "reweighting" in secs:
         phases = (f"{fit.get('reweight_rounds')} reweighting rounds "
                   f"{secs['reweighting']:.2f} s; the last: " + phases)
+    if fit.get("iteration_limit"):
+        lines.append("  WARNING: the last solve stopped at the iteration limit, so the estimate "
+                     "may not be the minimum (raise --max-iterations)")
     n_it = int(fit["iterations"])
     lines.append(f"  {n_it} iteration{'' if n_it == 1 else 's'}, {secs['total']:.2f} s "
                  f"({phases})")

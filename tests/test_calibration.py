@@ -263,3 +263,17 @@ def test_starting_values_are_computed_once_per_input_and_handed_out_as_copies():
     shifted = problem.initial_values(moved, problem.measurements(moved))
     assert shifted.trackers[tracker][0, 3] == pytest.approx(fresh.trackers[tracker][0, 3] + 0.01,
                                                            abs=1e-9)
+
+
+def test_a_solve_stopped_at_the_iteration_limit_says_so(tmp_path, capsys):
+    from probcal.cli import main
+    from probcal.dataset import read_yaml
+    from pathlib import Path
+    D = Path(__file__).parents[1] / "datasets" / "sarcos1993"
+    assert main(["calibrate", str(D), "--out", str(tmp_path / "R"), "--max-iterations",
+                 "1", "--no-reweight"]) == 0
+    assert "stopped at the iteration limit" in capsys.readouterr().out
+    assert read_yaml(tmp_path / "R" / "fit.yaml")["iteration_limit"] is True
+    assert main(["calibrate", str(D), "--out", str(tmp_path / "S"), "--no-reweight"]) == 0
+    assert "iteration limit" not in capsys.readouterr().out
+    assert read_yaml(tmp_path / "S" / "fit.yaml")["iteration_limit"] is False

@@ -308,3 +308,23 @@ def test_a_robust_fit_is_not_called_consistent(sarcos, tmp_path, capsys):
     html = out.read_text(encoding="utf-8")
     assert "Twice the robust cost" in html and "no chi-square test" in html
     assert "consistent with the stated noise" not in html
+
+
+def test_a_reweighted_fit_reproduces_its_before(tmp_path):
+    """The shipped dataset's fused fit rescales CPA's and the open loop's noise; fit.yaml's
+    'before' is at the stated noise, which the report's check now uses too (it compared
+    the scaled one and said the result might come from other data)."""
+    from pathlib import Path
+    D = Path(__file__).parents[1] / "datasets" / "sarcos1993"
+    R = tmp_path / "R"
+    assert main(["calibrate", str(D), "--out", str(R), "--quiet"]) == 0
+    fit = read_yaml(R / "fit.yaml")
+    assert fit["noise_scale"]["cpa"] > 5
+    data = collect(R, D)
+    assert not [n for n in data.notes if "differs from fit.yaml" in n], data.notes
+    # the residuals before are whitened as after, by the scaled noise: about the stated
+    # chi-square over the scale squared (the joint-reading priors are not scaled)
+    cpa = data.residuals[data.residuals["method"] == "cpa"]
+    ratio = (cpa["before"] ** 2).sum() * fit["noise_scale"]["cpa"] ** 2 / \
+        fit["chi2_measurements_before"]["cpa"]
+    assert 0.8 < ratio < 1.25, ratio

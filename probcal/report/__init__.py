@@ -196,7 +196,9 @@ def _check_dataset(dataset, res: dict, params: pd.DataFrame, methods: list) -> N
 
 
 def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
-    """Whitened residuals and open-loop position errors at the solver's starting point."""
+    """At the solver's starting point: the chi-square per method at the stated noise (as
+    fit.yaml's ``chi2_measurements_before``), the whitened residuals (whitened as the
+    final fit's, with a fused fit's noise scale) and the open-loop position errors."""
     from probcal.graph import build
     from probcal.model.kinematics import forward
     from probcal.problem import initial_values, measurements
@@ -209,13 +211,16 @@ def _before(dataset, res: dict, params: pd.DataFrame, fit: dict, methods: list):
     if fit.get("wrench_span"):                   # the fit did not assume the seed's model
         meas.wrench_span = False
     init = initial_values(dataset, meas)
-    if fit.get("noise_scale"):                  # the fused solve rescaled a method's noise
-        from probcal.reweight import scale_noise
-        meas = scale_noise(meas, fit["noise_scale"])
     status = params.set_index("name")["status"]
     free = np.array([status.get(n, "held") != "held" for n in arm.param_names])
     problem = build(meas, init, free, robust=fit.get("robust"), robust_k=fit.get("robust_k"))
+    # fit.yaml's chi2_measurements_before is at the stated noise (the first solve's start)
     chi2, table = residual_table(problem, problem.values)
+    if fit.get("noise_scale"):                  # the fused solve rescaled a method's noise:
+        from probcal.reweight import scale_noise   # shown whitened as 'after' is
+        scaled = build(scale_noise(meas, fit["noise_scale"]), init, free,
+                       robust=fit.get("robust"), robust_k=fit.get("robust_k"))
+        table = residual_table(scaled, scaled.values)[1]
 
     rows = []
     frames = res["frames"]
