@@ -135,9 +135,10 @@ MAX_CHOICE_ROUNDS = 3
 
 
 def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
-                   validation: Dataset | None = None, **kwargs) -> Outcome:
+                   validation: Dataset | None = None, progress=None, **kwargs) -> Outcome:
     """Calibrate ``dataset`` as ``choices`` say (module docstring). ``validation``: the
-    dataset to choose on (default: cross-validation); other keywords (robust, robust_k,
+    dataset to choose on (default: cross-validation); ``progress``: None or a callable
+    told each step of the choices as a short text; other keywords (robust, robust_k,
     max_iterations, reweight, wrench_span) go to :func:`probcal.calibration.calibrate`.
     The result's fit.yaml records each choice and, with ``validation``, its score there.
 
@@ -158,8 +159,11 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
         choices.joint_sigma == "auto" or choices.model == "auto" or
         (choices.model == "prior" and choices.prior is None))
     rounds, seen, joints = [], set(), fixed
-    for _ in range(MAX_CHOICE_ROUNDS if iterate else 1):
-        done = _one_round(dataset, choices, methods, validation, kwargs, joints)
+    say = progress or (lambda text: None)
+    for k in range(MAX_CHOICE_ROUNDS if iterate else 1):
+        step = (lambda text, k=k: say(f"round {k + 1} of choices: {text}")) if iterate \
+            else say
+        done = _one_round(dataset, choices, methods, validation, kwargs, joints, step)
         rounds.append(done)
         key = done.key
         if not iterate or not done.joints or key in seen or \
@@ -179,6 +183,7 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
     if result.deflection is not None:
         kwargs["deflection"] = [dataset.arm.joints[j].name for j in result.deflection.joints]
     if choices.predictive_cv:
+        say(f"the predictive variance factor by {choices.folds}-fold cross-validation")
         result.fit["predictive_variance"] = selection.predictive_variance_factor(
             dataset, result, methods, folds=choices.folds, **kwargs)
     return Outcome(result=result, joint_sigma=sigma_info, model=chosen,
@@ -214,9 +219,10 @@ class _Round:
 
 
 def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
-               joints) -> _Round:
+               joints, say=lambda text: None) -> _Round:
     """The joint sigma, the model and the deflecting joints, each as ``choices`` say, with
-    ``joints`` (names or None) in the model while the first two are chosen."""
+    ``joints`` (names or None) in the model while the first two are chosen; ``say`` is
+    told each search as it starts."""
     import time
 
     from probcal import selection
@@ -227,8 +233,12 @@ def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
     if joints:
         kwargs["deflection"] = list(joints)
     folds = choices.folds
+    on = "on the validation data" if validation is not None else \
+        f"by {folds}-fold cross-validation"
+    with_ = f", {', '.join(joints)} deflecting" if joints else ""
     sigma_info = None
     if choices.joint_sigma == "auto":
+        say(f"choosing the joint sigma {on}{with_}")
         sigma, sigma_info = selection.select_joint_sigma(
             dataset, methods, validation=validation, folds=folds, **kwargs)
         dataset = selection.with_joint_sigma(dataset, sigma)
@@ -245,6 +255,8 @@ def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
                                       "angle": prior[1] / u.angle_scale,
                                       "length_unit": u.length, "angle_unit": u.angle}
     else:
+        if choices.model in ("auto", "prior") and (choices.model == "auto" or prior is None):
+            say(f"choosing the model {on}{with_}")
         result, chosen = selection.calibrate_model(
             dataset, choices.model, methods, tolerance=prior, validation=validation,
             folds=folds,
@@ -261,6 +273,7 @@ def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
     chosen_joints = tuple(joints or ())
     if choices.deflection == "auto":
         rung, _ = selection._candidate_of(result)
+        say(f"choosing the deflecting joints {on}, model {rung.label(dataset.arm.units)}")
         previous = result.fit
         kwargs.pop("deflection", None)
         result, deflection_info = selection.select_deflection(

@@ -90,11 +90,17 @@ def test_cli_model_rungs_and_folds(tmp_path, capsys):
     write(puma(30, 3e-4, 5), tmp_path / "d")
     assert main(["calibrate", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--model",
                  "auto", "--folds", "3"]) == 0
-    out = capsys.readouterr().out
+    cap = capsys.readouterr()
+    out = cap.out
     assert "model selection: 3-fold cross-validation over poses" in out
     assert "<- chosen" in out and "CV RMSE" in out
+    # progress of the search on stderr, one line as it starts
+    assert cap.err == "probcal calibrate: choosing the model by 3-fold cross-validation ...\n"
     fit = yaml.safe_load((tmp_path / "r" / "fit.yaml").read_text())
     assert fit["model_selection"]["folds"] == 3
+    assert main(["calibrate", str(tmp_path / "d"), "--out", str(tmp_path / "q"), "--model",
+                 "auto", "--folds", "3", "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
     assert main(["calibrate", str(tmp_path / "d"), "--out", str(tmp_path / "f"), "--model",
                  "frames", "--quiet"]) == 0
     p = pd.read_csv(tmp_path / "f" / "parameters.csv")

@@ -3,6 +3,8 @@
 [--predictive-cv] [--joint-sigma SIGMA|auto] [--deflection JOINTS|auto]"""
 from __future__ import annotations
 
+import sys
+
 from probcal.commands.args import positive_float, positive_int
 from probcal.errors import ProbcalError
 
@@ -110,7 +112,11 @@ def run(args) -> int:
     choices.check()                                  # before loading the validation data
     choices.check_folds(args.folds, validation=args.validation is not None)
     validation = load(args.validation) if args.validation else None
+    def progress(text):
+        print(f"probcal calibrate: {text} ...", file=sys.stderr, flush=True)
+
     outcome = ch.calibrate_with(dataset, choices, methods, validation=validation,
+                                progress=None if args.quiet else progress,
                                 robust=args.robust, robust_k=args.robust_k,
                                 max_iterations=args.max_iterations,
                                 reweight=not args.no_reweight,
