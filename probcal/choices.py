@@ -71,6 +71,11 @@ class Choices:
             raise ProbcalError(None, f"--joint-sigma must be positive, got {self.joint_sigma}")
 
     @property
+    def chooses_model(self) -> bool:
+        """Whether the model (a rung, or a prior's tolerance) is chosen on data not fitted."""
+        return self.model == "auto" or (self.model == "prior" and self.prior is None)
+
+    @property
     def selecting(self) -> bool:
         """Whether anything is chosen on data not fitted (so folds matter)."""
         return self.model in ("auto", "prior") or self.joint_sigma == "auto" or \
@@ -155,9 +160,8 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
     if choices.gravity is not None:
         kwargs["gravity"] = tuple(choices.gravity)
     fixed = None if choices.deflection in (None, "auto") else list(choices.deflection)
-    iterate = choices.deflection == "auto" and (
-        choices.joint_sigma == "auto" or choices.model == "auto" or
-        (choices.model == "prior" and choices.prior is None))
+    iterate = choices.deflection == "auto" and (choices.joint_sigma == "auto" or
+                                                choices.chooses_model)
     rounds, seen, joints = [], set(), fixed
     say = progress or (lambda text: None)
     for k in range(MAX_CHOICE_ROUNDS if iterate else 1):
@@ -255,7 +259,7 @@ def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,
                                       "angle": prior[1] / u.angle_scale,
                                       "length_unit": u.length, "angle_unit": u.angle}
     else:
-        if choices.model in ("auto", "prior") and (choices.model == "auto" or prior is None):
+        if choices.chooses_model:
             say(f"choosing the model {on}{with_}")
         result, chosen = selection.calibrate_model(
             dataset, choices.model, methods, tolerance=prior, validation=validation,

@@ -77,6 +77,11 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+def _progress(text: str) -> None:
+    """A step of the choices, on stderr as it starts."""
+    print(f"probcal calibrate: {text} ...", file=sys.stderr, flush=True)
+
+
 def run(args) -> int:
     from probcal import choices as ch              # the library, on use (fast --help)
     from probcal import selection
@@ -112,11 +117,8 @@ def run(args) -> int:
     choices.check()                                  # before loading the validation data
     choices.check_folds(args.folds, validation=args.validation is not None)
     validation = load(args.validation) if args.validation else None
-    def progress(text):
-        print(f"probcal calibrate: {text} ...", file=sys.stderr, flush=True)
-
     outcome = ch.calibrate_with(dataset, choices, methods, validation=validation,
-                                progress=None if args.quiet else progress,
+                                progress=None if args.quiet else _progress,
                                 robust=args.robust, robust_k=args.robust_k,
                                 max_iterations=args.max_iterations,
                                 reweight=not args.no_reweight,

@@ -82,15 +82,6 @@ def pose3_matrix(values: gtsam.Values, key: int) -> np.ndarray:
 
 
 # --- robust kernels, per measurement ---------------------------------------------------
-def _rho2_psi(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
-    """``2 rho(e)`` and ``psi(e) = rho'(e)`` of the kernel (e > 0)."""
-    if kind == "huber":
-        return (np.where(e <= k, e * e, 2.0 * k * e - k * k), np.minimum(e, k))
-    if kind == "cauchy":
-        return k * k * np.log1p((e / k) ** 2), e / (1.0 + (e / k) ** 2)
-    raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
-
-
 def kernel_slopes(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
     """``psi(e) = rho'(e)`` and ``psi'(e) = rho''(e)`` of the kernel (e > 0)."""
     if kind == "huber":
@@ -99,6 +90,14 @@ def kernel_slopes(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.nd
         u = (e / k) ** 2
         return e / (1.0 + u), (1.0 - u) / (1.0 + u) ** 2
     raise ValueError(f"unknown robust kernel {kind!r} (use huber or cauchy)")
+
+
+def _rho2_psi(kind: str, e: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """``2 rho(e)`` and ``psi(e) = rho'(e)`` of the kernel (e > 0)."""
+    psi = kernel_slopes(kind, e, k)[0]
+    if kind == "huber":
+        return np.where(e <= k, e * e, 2.0 * k * e - k * k), psi
+    return k * k * np.log1p((e / k) ** 2), psi
 
 
 def robust_scale(kind: str | None, e: np.ndarray, k: float) -> np.ndarray:

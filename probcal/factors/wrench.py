@@ -240,7 +240,7 @@ class _Profile:
         active = np.ones(K, dtype=bool)          # trials still moving
         for _ in range(PROFILE_ITERATIONS):
             g, H = self._newton(self.x)
-            dx = -self._solve(H, g)
+            dx = -np.linalg.solve(H, g[..., None])[..., 0]
             active &= -np.sum(g * dx, axis=1) > PROFILE_TOL * np.maximum(cost, 1.0)
             if not active.any():
                 break
@@ -258,8 +258,7 @@ class _Profile:
             cost = np.sum(E * E, axis=1)
         self.robust = robust
         self.residual = E
-        Q, _ = np.linalg.qr(self._apply(robust, np.broadcast_to(A, (K,) + A.shape)))
-        self.Q = Q                                                        # (K, m, p)
+        self.Q = np.linalg.qr(self._latent_jacobian(robust))[0]           # (K, m, p)
 
     def _newton(self, x):
         """Gradient (K, p) and Hessian (K, p, p) of half the cost in x: the kernel rows'
@@ -280,14 +279,13 @@ class _Profile:
         H = self.A.T @ (Hr @ self.A)                                        # (K, p, p)
         definite = np.all(np.linalg.eigvalsh(H) > 0, axis=1)
         if not definite.all():
-            robust = self._at(x)[1]
-            Ae = self._apply(robust, np.broadcast_to(self.A, (K,) + self.A.shape))
+            Ae = self._latent_jacobian(self._at(x)[1])
             H[~definite] = (np.swapaxes(Ae, 1, 2) @ Ae)[~definite]
         return g, H
 
-    @staticmethod
-    def _solve(H, g):
-        return np.linalg.solve(H, g[..., None])[..., 0]
+    def _latent_jacobian(self, robust) -> np.ndarray:
+        """dE/dx per trial (K, m, p): A with the kernel applied to its rows."""
+        return self._apply(robust, np.broadcast_to(self.A, (len(self.b),) + self.A.shape))
 
     def _at(self, x):
         r = self.b + x @ self.A.T
