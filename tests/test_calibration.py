@@ -274,6 +274,8 @@ def test_a_solve_stopped_at_the_iteration_limit_says_so(tmp_path, capsys):
                  "1", "--no-reweight"]) == 0
     assert "stopped at the iteration limit" in capsys.readouterr().out
     assert read_yaml(tmp_path / "R" / "fit.yaml")["iteration_limit"] is True
+    from probcal.report import collect
+    assert any("iteration limit" in n for n in collect(tmp_path / "R").notes)
     assert main(["calibrate", str(D), "--out", str(tmp_path / "S"), "--no-reweight"]) == 0
     assert "iteration limit" not in capsys.readouterr().out
     assert read_yaml(tmp_path / "S" / "fit.yaml")["iteration_limit"] is False

@@ -295,6 +295,10 @@ def collect(result_dir, dataset_dir=None, progress: Progress = None) -> ReportDa
     if "residuals" in res:
         r = res["residuals"].rename(columns={"whitened": "after"})
         data.residuals = r
+    if fit.get("iteration_limit"):
+        data.notes.append("The last solve stopped at the iteration limit (fit.yaml "
+                          "iteration_limit), so the estimate may not be the minimum: "
+                          "calibrate again with a larger --max-iterations.")
     if dataset_dir is None:
         data.notes.append("No dataset given (--dataset): residuals are shown after "
                           "calibration only, and there is no comparison with truth.")
