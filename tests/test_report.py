@@ -328,3 +328,24 @@ def test_a_reweighted_fit_reproduces_its_before(tmp_path):
     ratio = (cpa["before"] ** 2).sum() * fit["noise_scale"]["cpa"] ** 2 / \
         fit["chi2_measurements_before"]["cpa"]
     assert 0.8 < ratio < 1.25, ratio
+
+
+def test_one_large_change_does_not_flatten_the_others(puma_mm):
+    """A bar 30 times a panel's typical one (a trade-off parameter) is written at the
+    panel's edge, and the scale is that of the others; otherwise every bar is drawn."""
+    D, R = puma_mm
+    data = collect(R, D)
+    fig = F.fig_parameter_changes(data)
+    assert not any("off the scale" in ax.get_xlabel() for ax in fig.axes)
+    p = data.parameters
+    lengths = p.index[(p["group"] == "dh") & p["identifiable"] & (p["kind"] == "length")]
+    others = (p.loc[lengths, "change"].abs() + 2 * p.loc[lengths, "std"]).max()
+    p.loc[lengths[0], "change"] = 1e3 * others
+    fig = F.fig_parameter_changes(data)
+    ax = [a for a in fig.axes if "off the scale" in a.get_xlabel()]
+    assert len(ax) == 1
+    s, _ = F._display_scale(data, "length")
+    lo, hi = ax[0].get_xlim()
+    assert hi <= 1.2 * others * s and lo >= -1.2 * others * s     # the others' scale
+    texts = [t.get_text() for t in ax[0].texts]
+    assert texts == [f"{1e3 * others * s:.3g} ± {2 * p.loc[lengths[0], 'std'] * s:.2g}"]

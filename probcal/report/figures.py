@@ -168,8 +168,15 @@ def fig_position_errors(data):
     return fig
 
 
+#: a bar reaching this many times a panel's typical (median) one is off its scale: drawn
+#: as an arrow at the edge with its value written, so that one large change (a parameter
+#: trading with another) does not flatten the others into the axis
+OFF_SCALE = 30.0
+
+
 def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
-    """Horizontal error bars of ``value`` +- 2 std, a panel for lengths and one for angles."""
+    """Horizontal error bars of ``value`` +- 2 std, a panel for lengths and one for angles
+    (bars that dwarf the others written at the edge, :data:`OFF_SCALE`)."""
     kinds = [k for k in ("length", "angle") if (rows["kind"] == k).any()]
     if not kinds:
         return None
@@ -183,14 +190,31 @@ def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
         e = 2.0 * r["std"].to_numpy(float) * s
         y = np.arange(len(r))[::-1]
         outside = np.abs(v) > e
-        for mask, color in ((~outside, AFTER), (outside, BAD)):
+        reach = np.abs(v) + np.nan_to_num(e)
+        typical = float(np.median(reach[reach > 0])) if (reach > 0).any() else 0.0
+        off = reach > OFF_SCALE * typical if typical > 0 else np.zeros(len(r), bool)
+        if off.all():
+            off[:] = False
+        for mask, color in ((~outside & ~off, AFTER), (outside & ~off, BAD)):
             if mask.any():
                 ax.errorbar(v[mask], y[mask], xerr=e[mask], fmt="o", ms=4, color=color,
                             ecolor=color, elinewidth=1.2, capsize=2.5)
         ax.axvline(0.0, color="black", lw=0.8)
         ax.set_yticks(y, r["name"].tolist(), fontsize=7)
         ax.set_ylim(-0.7, len(r) - 0.3)
-        ax.set_xlabel(f"{title} ({unit}), bars ±2σ", fontsize=8)
+        note = ""
+        if off.any():
+            lim = 1.15 * float(reach[~off].max())
+            ax.set_xlim(-lim, lim)
+            for vi, ei, yi in zip(v[off], e[off], y[off]):
+                edge = lim if vi > 0 else -lim
+                ax.plot(edge, yi, marker=">" if vi > 0 else "<", ms=7, color=BAD,
+                        clip_on=False)
+                ax.annotate(f"{vi:.3g} ± {ei:.2g}", (edge, yi), fontsize=6.5, color=BAD,
+                            va="center", ha="right" if vi > 0 else "left",
+                            xytext=(-8 if vi > 0 else 8, 0), textcoords="offset points")
+            note = "; arrows: off the scale"
+        ax.set_xlabel(f"{title} ({unit}), bars ±2σ{note}", fontsize=8)
         ax.tick_params(axis="x", labelsize=7)
         ax.grid(axis="x", color="#eeeeee")
     return fig
@@ -291,7 +315,8 @@ FIGURES = (
     ("parameter_changes", "Change of each estimated DH parameter",
      "Estimate − nominal with ±2σ bars, in the result's length and angle units; a bar "
      "that does not reach zero is a significant correction, unless the parameter trades "
-     "with another (Identifiability: strongly correlated estimates).", fig_parameter_changes),
+     "with another (Identifiability: strongly correlated estimates). A change 30 times the "
+     "typical one is an arrow at the edge with its value written.", fig_parameter_changes),
     ("residual_histograms", "Whitened residuals",
      "Histograms of whitened residuals (residual / its standard deviation) per method and "
      "measurement kind (CPA axis ties are tabulated instead). After calibration they "
