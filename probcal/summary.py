@@ -22,6 +22,14 @@ def robust_caveat(fit: dict) -> str | None:
             f"fit without --robust to test the noise)")
 
 
+def iteration_caveat(fit: dict) -> str | None:
+    """fit.yaml ``iteration_limit``: why the estimate may not be the minimum; else None."""
+    if not fit.get("iteration_limit"):
+        return None
+    return ("the last solve stopped at the iteration limit, so the estimate may not be the "
+            "minimum (raise --max-iterations)")
+
+
 def _fmt_len(v_m: float, units: Units) -> str:
     return f"{v_m / units.length_scale:.4g} {units.length}"
 
@@ -105,9 +113,8 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     if "reweighting" in secs:
         phases = (f"{fit.get('reweight_rounds')} reweighting rounds "
                   f"{secs['reweighting']:.2f} s; the last: " + phases)
-    if fit.get("iteration_limit"):
-        lines.append("  WARNING: the last solve stopped at the iteration limit, so the estimate "
-                     "may not be the minimum (raise --max-iterations)")
+    if iteration_caveat(fit):
+        lines.append(f"  WARNING: {iteration_caveat(fit)}")
     n_it = int(fit["iterations"])
     lines.append(f"  {n_it} iteration{'' if n_it == 1 else 's'}, {secs['total']:.2f} s "
                  f"({phases})")

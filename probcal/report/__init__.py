@@ -32,6 +32,7 @@ from scipy import stats
 from probcal.errors import DatasetError
 from probcal.model.arm import joints_differ
 from probcal.results import load_result
+from probcal.summary import iteration_caveat
 from probcal.units import Units
 
 __all__ = ["ReportData", "collect", "write_report", "FRAME_PREFIXES"]
@@ -295,10 +296,9 @@ def collect(result_dir, dataset_dir=None, progress: Progress = None) -> ReportDa
     if "residuals" in res:
         r = res["residuals"].rename(columns={"whitened": "after"})
         data.residuals = r
-    if fit.get("iteration_limit"):
-        data.notes.append("The last solve stopped at the iteration limit (fit.yaml "
-                          "iteration_limit), so the estimate may not be the minimum: "
-                          "calibrate again with a larger --max-iterations.")
+    caveat = iteration_caveat(fit)
+    if caveat:
+        data.notes.append(f"{caveat[0].upper()}{caveat[1:]} (fit.yaml iteration_limit).")
     if dataset_dir is None:
         data.notes.append("No dataset given (--dataset): residuals are shown after "
                           "calibration only, and there is no comparison with truth.")

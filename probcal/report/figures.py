@@ -192,9 +192,7 @@ def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
         outside = np.abs(v) > e
         reach = np.abs(v) + np.nan_to_num(e)
         typical = float(np.median(reach[reach > 0])) if (reach > 0).any() else 0.0
-        off = reach > OFF_SCALE * typical if typical > 0 else np.zeros(len(r), bool)
-        if off.all():
-            off[:] = False
+        off = reach > OFF_SCALE * typical          # never all: the median is not off
         for mask, color in ((~outside & ~off, AFTER), (outside & ~off, BAD)):
             if mask.any():
                 ax.errorbar(v[mask], y[mask], xerr=e[mask], fmt="o", ms=4, color=color,
