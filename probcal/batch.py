@@ -61,15 +61,16 @@ RESULT_FILES = ("arm.yaml", "frames.yaml", "parameters.csv", "covariance.csv",
 FIT_COLUMNS = ["methods", "chi2", "dof", "p_value", "n_estimated", "n_held", "seconds"]
 SCORE_COLUMNS = ["nees", "nees_dof", "within_1sigma", "within_2sigma", "psi_l", "psi_a"]
 CALIBRATE_COLUMNS = ["dataset", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS, "source",
-                     "model", "deflection", "validation", "validation_rmse"]
+                     "model", "deflection", "validation", "validation_rmse", "iteration_limit"]
 SIMULATE_BASE_COLUMNS = ["seed", "status", "error", *FIT_COLUMNS, *SCORE_COLUMNS]
 
 
 def simulate_columns(arm: Arm) -> list[str]:
     """Columns of a ``batch simulate`` summary: the base ones, then ``err.<p>`` and
-    ``std.<p>`` (SI) for every DH parameter ``p`` of ``arm``."""
+    ``std.<p>`` (SI) for every DH parameter ``p`` of ``arm``, then ``iteration_limit``
+    (last, so that an older summary is upgraded by appending it)."""
     return (SIMULATE_BASE_COLUMNS + [f"err.{n}" for n in arm.param_names]
-            + [f"std.{n}" for n in arm.param_names])
+            + [f"std.{n}" for n in arm.param_names] + ["iteration_limit"])
 
 
 # ---------------------------------------------------------------------------------------
@@ -199,7 +200,7 @@ def _fit_fields(result) -> dict:
     fit = result.fit
     return {"methods": "+".join(result.methods), "chi2": fit["chi2"], "dof": fit["dof"],
             "p_value": fit["p_value"], "n_estimated": fit["n_estimated"],
-            "n_held": fit["n_held"]}
+            "n_held": fit["n_held"], "iteration_limit": bool(fit.get("iteration_limit"))}
 
 
 def is_complete_result(path: str | Path) -> bool:
@@ -525,6 +526,7 @@ class BatchReport:
     seconds: float
     workers: int
     failures: list = field(default_factory=list)   # (key, error) of the summary's error rows
+    at_limit: list = field(default_factory=list)   # keys of ok rows whose solve hit the limit
 
     def text(self, shown: int = 10) -> str:
         what = f"{self.ran} run ({self.ok} ok, {self.errors} error{'s' * (self.errors != 1)})"
@@ -536,6 +538,12 @@ class BatchReport:
         if len(self.failures) > shown:
             lines.append(f"  ... and {len(self.failures) - shown} more (the summary's error "
                          f"column)")
+        if self.at_limit:
+            keys = ", ".join(self.at_limit[:shown]) + (", ..." if len(self.at_limit) > shown
+                                                       else "")
+            lines.append(f"  warning: {len(self.at_limit)} stopped at the iteration limit, so "
+                         f"their estimates may not be the minimum (summary column "
+                         f"iteration_limit; raise --max-iterations): {keys}")
         return "\n".join(lines)
 
 
@@ -665,11 +673,13 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
         final = SummaryLog(out / SUMMARY, columns).open()
         failures = [(str(k), str(r.get("error") or "error")) for k, r in final.items()
                     if r["status"] != "ok"]
+        at_limit = [str(k) for k, r in final.items()
+                    if r["status"] == "ok" and r.get("iteration_limit") == "true"]
     return BatchReport(out=out, summary=out / SUMMARY, total=len(keys),
                        skipped=len(keys) - len(run_keys), ran=n_ok + n_err, ok=n_ok,
                        errors=n_err, failed=len(failures), repaired=log.dropped,
                        seconds=time.perf_counter() - t0, workers=n_workers,
-                       failures=failures)
+                       failures=failures, at_limit=at_limit)
 
 
 def _remove_leftovers(out: Path) -> None:

@@ -14,7 +14,7 @@ import pytest
 from probcal.arms import builtin_arm
 from probcal.batch import (CALIBRATE_COLUMNS, SUMMARY, SummaryLog, batch_calibrate,
                            batch_simulate, choice_texts, dataset_names, is_complete_result,
-                           parse_seeds, read_summary, seed_folder)
+                           parse_seeds, read_summary, seed_folder, simulate_columns)
 from probcal.cli import main
 from probcal.dataset import write
 from probcal.errors import ProbcalError
@@ -535,7 +535,11 @@ def test_docs_list_the_summary_columns():
     assert documented == CALIBRATE_COLUMNS
     assert SIMULATE_BASE_COLUMNS == ["seed"] + [c for c in CALIBRATE_COLUMNS[1:]
                                                if c not in ("source", "model", "deflection",
-                                                            "validation", "validation_rmse")]
+                                                            "validation", "validation_rmse",
+                                                            "iteration_limit")]
+    columns = simulate_columns(builtin_arm("sarcos5"))
+    assert columns[:len(SIMULATE_BASE_COLUMNS)] == SIMULATE_BASE_COLUMNS
+    assert columns[-1] == "iteration_limit" and "`iteration_limit` last" in text
 
 
 def test_batch_makes_the_choices_on_each_datasets_validation_data(tmp_path, capsys):
@@ -610,3 +614,23 @@ def test_a_validation_dataset_of_another_arm_is_an_error_row(tmp_path):
     with pytest.raises(ProbcalError, match="nothing else"):
         batch_calibrate(data, tmp_path / "R2", workers=0, progress=False,
                         validation="{dataset.parent}")
+
+
+def test_a_fit_stopped_at_the_iteration_limit_is_flagged_in_the_summary(tmp_path):
+    """A user scanning a batch must see which estimates may not be minima: the summary's
+    iteration_limit column and a warning line naming them (calibrate and simulate)."""
+    data = make_datasets(tmp_path, 1, poses=20)
+    short = batch_calibrate(data, tmp_path / "short", workers=0, progress=False,
+                            max_iterations=1)
+    full = batch_calibrate(data, tmp_path / "full", workers=0, progress=False)
+    assert read_summary(tmp_path / "short")["iteration_limit"].tolist() == [True]
+    assert read_summary(tmp_path / "full")["iteration_limit"].tolist() == [False]
+    assert short.at_limit == ["ds0"] and "1 stopped at the iteration limit" in short.text()
+    assert "ds0" in short.text().splitlines()[-1]
+    assert full.at_limit == [] and "iteration limit" not in full.text()
+    rep = batch_simulate(builtin_arm("sarcos5"), ["open-loop"], tmp_path / "MC", seeds=[0],
+                         workers=0, progress=False,
+                         calibrate_options={"max_iterations": 1},
+                         simulate_options={"poses": 20})
+    assert read_summary(tmp_path / "MC")["iteration_limit"].tolist() == [True]
+    assert rep.at_limit == ["0"]

@@ -49,7 +49,8 @@ def _common(p) -> None:
     p.add_argument("--robust", choices=["huber", "cauchy"],
                    help="per-measurement robust kernel against outliers")
     p.add_argument("--robust-k", type=positive_float, help="kernel width in whitened units")
-    p.add_argument("--max-iterations", type=_positive, default=100)
+    p.add_argument("--max-iterations", type=_positive, default=100,
+                   help="Levenberg-Marquardt iterations per solve (default 100)")
     p.add_argument("--keep-errors", action="store_true",
                    help="on a re-run, do not retry rows with status error")
     p.add_argument("--quiet", action="store_true", help="no progress line, no summary")

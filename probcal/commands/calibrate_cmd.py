@@ -72,7 +72,8 @@ def register(sub):
     p.add_argument("--no-reweight", action="store_true",
                    help="when fusing, keep every method's stated noise even if its residuals "
                         "are inconsistent with it (default: scale such a method's noise)")
-    p.add_argument("--max-iterations", type=positive_int, default=100)
+    p.add_argument("--max-iterations", type=positive_int, default=100,
+                   help="Levenberg-Marquardt iterations per solve (default 100)")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
     p.set_defaults(func=run)
 
