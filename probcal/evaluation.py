@@ -32,7 +32,7 @@ from probcal.analysis.ranges import count_outside, outside_ranges, ranges_in_uni
 from probcal.analysis.metrics import error_summary, heldout_errors
 from probcal.errors import CalibrationError, DatasetError
 from probcal.model.arm import joints_differ
-from probcal.results import load_result
+from probcal.results import DEFLECTION, load_result
 from probcal.units import Units
 
 UNCERTAINTY = ("stated", "scaled", "cv", "none")
@@ -158,15 +158,21 @@ class Evaluation:
         return lines
 
 
-def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
+def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
+             without_deflection: bool = False) -> Evaluation:
     """Errors of the result folder ``result_path`` on ``dataset`` (a loaded
     :class:`probcal.dataset.Dataset` with poses). ``uncertainty``: 'stated', 'scaled' (by
     the fit's variance factor), 'cv' (scaled, times the cross-validated factor) or
-    'none'."""
+    'none'. ``without_deflection``: the folder's arm.yaml and frames.yaml alone, its
+    deflection.yaml ignored (what a tool reading only FORMAT.md's files predicts)."""
     if uncertainty not in UNCERTAINTY:
         raise ValueError(f"uncertainty must be one of {UNCERTAINTY}, got {uncertainty!r}")
     result_path = Path(result_path)
-    res = load_result(result_path)
+    if without_deflection and not (result_path / DEFLECTION).is_file():
+        raise CalibrationError(result_path / DEFLECTION, "missing: --without-deflection "
+                                                         "needs a result with a deflection "
+                                                         "model")
+    res = load_result(result_path, without_deflection=without_deflection)
     arm = res["arm"]
     ds_path = None if dataset.path is None else Path(dataset.path)
     poses_file = None if ds_path is None else ds_path / "poses.csv"
@@ -193,6 +199,10 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
         for marker, g in errors.groupby("marker", sort=True):
             summary[str(marker)] = error_summary(g)
     out = Evaluation(result=result_path, dataset=ds_path, errors=errors, summary=summary)
+    if without_deflection:
+        out.notes.append("deflection.yaml ignored: arm.yaml and frames.yaml alone (the rigid "
+                         "part, the arm at the fitted poses' mean deflection); the predicted "
+                         "uncertainty leaves out the deflection the rigid part cannot follow")
     ranges = (res.get("fit") or {}).get("joint_ranges")
     if ranges:
         out.ranges = ranges_in_units(_checked_ranges(ranges, arm, result_path / "fit.yaml"),
@@ -211,6 +221,10 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled") -> Evaluation:
     if uncertainty in ("scaled", "cv") and not np.isfinite(s0):
         out.notes.append("no predicted uncertainty: fit.yaml gives no chi2 / dof to scale by")
         return out
+    if uncertainty in ("scaled", "cv") and model.fit.get("robust"):
+        out.notes.append(f"the fit was robust ({model.fit['robust']}): s0 = sqrt(2 x robust "
+                         f"cost / dof), a rough scale of the kernel-shrunk residuals, not "
+                         f"an estimate of the noise (docs/conventions.md)")
     k = 1.0
     if uncertainty == "cv":
         info = model.fit.get("predictive_variance") or {}

@@ -110,7 +110,8 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
     return path
 
 
-def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
+def load_result(path: str | Path, *, frames_required: bool = True,
+                without_deflection: bool = False) -> dict:
     """Read a result folder: arm (Arm, SI), frames (Frames, SI), parameters and covariance
     (DataFrames in the files' units), residuals and fit when present.
 
@@ -118,6 +119,9 @@ def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
     frames.yaml must be there; covariance.csv, residuals.csv and fit.yaml may be left
     out, but a file that is there is validated: anything malformed, non-numeric, NaN or
     inconsistent is a :class:`DatasetError` naming the file and what is wrong.
+    ``without_deflection``: the rigid part alone, as a reader of FORMAT.md's files only
+    sees it: deflection.yaml is validated, then left out, and its parameters' rows with it
+    (the covariance of the others is their marginal one).
     """
     path = Path(path)
     if not path.is_dir():
@@ -144,6 +148,15 @@ def load_result(path: str | Path, *, frames_required: bool = True) -> dict:
         combined = (out.get("fit") or {}).get("combined") or []
         out["prediction_covariance"] = rf.read_covariance(
             path / PREDICTION_COVARIANCE, out["parameters"], combined=combined)
+    if without_deflection and deflection is not None:
+        drop = deflection.names(arm)
+        del out["deflection"]
+        out["parameters"] = out["parameters"][~out["parameters"]["name"].isin(drop)] \
+            .reset_index(drop=True)
+        for key in ("covariance", "prediction_covariance"):
+            if key in out:
+                keep = [n for n in out[key].index if n not in drop]
+                out[key] = out[key].loc[keep, keep]
     frames_file = path / "frames.yaml"
     if frames_file.is_file():
         out["frames"] = Frames.from_dict(read_yaml(frames_file), arm.units, frames_file)

@@ -222,6 +222,20 @@ def test_result_folder_round_trip_and_evaluate(tmp_path):
                ("fit", rigid.arm, rigid), ("part", r.arm, r),
                ("no reference", arm_in_reference(r.arm, r.deflection, none), r))}
     assert rms["part"] < 1.5 * rms["fit"] and rms["part"] < 0.95 * rms["no reference"], rms
+    # evaluate --without-deflection scores that rigid part from the folder alone, with the
+    # marginal covariance of the rigid parameters
+    alone = evaluate(tmp_path / "R", _load(tmp_path / "D"), uncertainty="stated",
+                     without_deflection=True)
+    assert alone.summary["all"]["position_rmse"] == pytest.approx(rms["part"], rel=1e-9)
+    assert alone.summary["all"]["position_rmse"] > 2 * ev.summary["all"]["position_rmse"]
+    assert any("deflection.yaml ignored" in n for n in alone.notes)
+    cov = load_result(tmp_path / "R", without_deflection=True)["covariance"]
+    full = loaded["covariance"]
+    assert not any(n.startswith("deflection.") for n in cov.index)
+    np.testing.assert_array_equal(cov.to_numpy(), full.loc[cov.index, cov.index].to_numpy())
+    write_result(rigid, tmp_path / "R-rigid")
+    with pytest.raises(CalibrationError, match="needs a result with a deflection model"):
+        evaluate(tmp_path / "R-rigid", _load(tmp_path / "D"), without_deflection=True)
     # without deflection.yaml the folder is a rigid model and much worse
     (tmp_path / "R" / "deflection.yaml").unlink()
     with pytest.raises(Exception, match="deflection"):

@@ -232,3 +232,17 @@ def test_a_result_with_combined_parameters_predicts_from_its_folder(tmp_path):
     # without the file (a folder written before it existed) it says why, as before
     (tmp_path / "R" / PREDICTION_COVARIANCE).unlink()
     assert "no prediction_covariance.csv" in evaluate(tmp_path / "R", held_out).notes[0]
+
+
+def test_a_robust_fits_variance_factor_is_called_what_it_is(folders, tmp_path):
+    """After --robust, s0 comes from the robust cost: evaluate says so rather than present
+    it as the noise's scale; a plain fit has no such note."""
+    root, train, test, result = folders
+    write_result(calibrate(load(train), robust="huber"), tmp_path / "robust")
+    robust = evaluate(tmp_path / "robust", load(test))
+    plain = evaluate(result, load(test))
+    assert any("the fit was robust (huber)" in n for n in robust.notes)
+    assert "not an estimate of the noise" in robust.text(load(test).arm.units)
+    assert not any("robust" in n for n in plain.notes)
+    assert not any("robust" in n for n in evaluate(tmp_path / "robust", load(test),
+                                                    uncertainty="stated").notes)

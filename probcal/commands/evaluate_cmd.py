@@ -1,4 +1,5 @@
-"""probcal evaluate RESULT DATASET [--out errors.csv] [--plot PNG] [--uncertainty scaled|cv|stated|none]"""
+"""probcal evaluate RESULT DATASET [--out errors.csv] [--plot PNG] [--uncertainty scaled|cv|stated|none]
+[--without-deflection]"""
 from __future__ import annotations
 
 
@@ -27,6 +28,9 @@ def register(sub):
                         "sqrt(chi2/dof) (default); cv: scaled, then multiplied by the "
                         "cross-validated factor of 'calibrate --predictive-cv'; as stated; "
                         "or not computed")
+    p.add_argument("--without-deflection", action="store_true",
+                   help="ignore the result's deflection.yaml: predict with its arm.yaml and "
+                        "frames.yaml alone, as a tool that reads only those would")
     p.set_defaults(func=run)
 
 
@@ -58,7 +62,8 @@ def run(args) -> int:
                                      "--uncertainty none")
     _check_order(args.result, args.dataset)
     dataset = load(args.dataset)
-    ev = evaluate(args.result, dataset, uncertainty=args.uncertainty)
+    ev = evaluate(args.result, dataset, uncertainty=args.uncertainty,
+                  without_deflection=args.without_deflection)
     units = dataset.arm.units
     print(ev.text(units))
     if args.out:
