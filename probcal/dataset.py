@@ -682,11 +682,21 @@ def _check_columns(kind: str, header: list[str], arm: Arm, file) -> tuple[bool, 
     return bool(quat), extras
 
 
+#: id and name cells (case-insensitive) that are a stringified missing value: str() of
+#: NaN, None and pandas.NA. A short id such as "NA" stays a name.
+MISSING_TEXTS = frozenset({"nan", "none", "<na>"})
+
+
 def _id_column(s: pd.Series, name: str, file, integer: bool) -> pd.Series:
     s = s.astype(str).str.strip()
     empty = (s == "").to_numpy()
     if empty.any():
         raise DatasetError(file, f"column {name!r} is empty at {_row(int(np.argmax(empty)))}")
+    missing = s.str.lower().isin(MISSING_TEXTS).to_numpy()
+    if missing.any():
+        i = int(np.argmax(missing))
+        raise DatasetError(file, f"column {name!r} reads {s.iloc[i]!r} at {_row(i)}: a missing "
+                                 f"value, not a name")
     if integer and s.str.fullmatch(r"[+-]?\d{1,18}").all():  # fits int64
         return s.astype("int64")
     return s

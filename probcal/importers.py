@@ -154,7 +154,7 @@ def _read_wide_csv(path: Path) -> tuple[pd.DataFrame, list[int]]:
 
 
 def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = None,
-              tracker: str = "tracker", length_unit: str = "m", angle_unit: str = "rad",
+              tracker: str = "poses", length_unit: str = "m", angle_unit: str = "rad",
               pose_column: str | None = None, marker_prefix: str = "p",
               skip_nan: bool = False) -> pd.DataFrame:
     """A wide CSV -> the SI ``poses`` table of FORMAT.md (one row per pose and marker).
@@ -269,7 +269,9 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
         raise DatasetError(path, "no complete measurement left after dropping missing values")
     out = out.sort_values(["_row", "marker"], key=_marker_order(names), kind="stable")
     out = out.drop(columns="_row").reset_index(drop=True)
-    out.attrs["csv_rows"] = len(raw)              # what --skip-nan dropped: the difference
+    out.attrs["csv_rows"] = len(raw)
+    out.attrs["rows_skipped"] = int((~keep_pose).sum())            # a joint reading missing
+    out.attrs["readings_skipped"] = int(keep_pose.sum()) * len(mk) - len(out)   # a coordinate
     return out
 
 

@@ -116,6 +116,23 @@ def test_pose_column_and_skip_nan(tmp_path):
         read_wide(csv, small_arm(), **kw)
     p = read_wide(csv, small_arm(), skip_nan=True, **kw)
     assert list(zip(p["pose"], p["marker"])) == [(7, "p1"), (7, "p2"), (8, "p1")]
+    assert (p.attrs["rows_skipped"], p.attrs["readings_skipped"]) == (1, 1)
+
+
+def test_import_says_what_skip_nan_dropped_and_defaults_to_formats_tracker(tmp_path, capsys):
+    """The import line counts the dropped CSV rows (a joint missing) and marker readings (a
+    coordinate missing) apart; without --tracker the tracker is FORMAT.md's default
+    ``poses``, the one from-urdf --frames-out writes by default."""
+    csv = small_wide(tmp_path, j1=[0.1, 0.2, np.nan], j2=[10.0, 20.0, 30.0],
+                     x2=[0.5, np.nan, 0.7])
+    (tmp_path / "arm.yaml").write_text(yaml.safe_dump(small_arm().to_dict()))
+    assert main(["import", "wide", str(csv), "--arm", str(tmp_path / "arm.yaml"), "--out",
+                 str(tmp_path / "D"), "--skip-nan"]) == 0
+    out = capsys.readouterr().out
+    assert "2 poses x 2 markers" in out
+    assert "dropped 1 CSV row (a joint reading missing) and 1 marker reading (a " \
+           "coordinate missing)" in out
+    assert set(pd.read_csv(tmp_path / "D" / "poses.csv")["tracker"]) == {"poses"}
 
 
 def test_nan_marker_error(tmp_path):

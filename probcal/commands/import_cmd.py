@@ -26,7 +26,8 @@ def register(subparsers) -> None:
                     help="auto: every x<k>,y<k>,z<k> group is marker <prefix><k> (default)")
     p.add_argument("--marker-prefix", default=None, help="name prefix for --marker-groups "
                    "auto (default p: markers p1, p2, ...)")
-    p.add_argument("--tracker", default="tracker", help="tracker name (default tracker)")
+    p.add_argument("--tracker", default="poses",
+                   help="tracker name (default: poses, FORMAT.md's default, as from-urdf's)")
     p.add_argument("--joint-map", nargs="+", default=[], metavar="JOINT=COLUMN",
                    help="CSV column of an arm joint (default: the joint's own name)")
     p.add_argument("--length-unit", default="m", choices=["m", "mm"],
@@ -106,10 +107,17 @@ def run(args) -> int:
                       f"{'it starts' if len(absent) == 1 else 'they start'} from the "
                       f"registration on the data alone",
                       file=sys.stderr)
-    dropped = p.attrs.get("csv_rows", 0) * len(markers) - len(p)
-    print(f"wrote {args.out}: {p['pose'].nunique()} poses x {len(markers)} markers "
+    n_poses = p["pose"].nunique()
+    rows_dropped, readings_dropped = p.attrs["rows_skipped"], p.attrs["readings_skipped"]
+    skipped = [f"{_count(rows_dropped, 'CSV row')} (a joint reading missing)"] * \
+        (rows_dropped > 0) + [f"{_count(readings_dropped, 'marker reading')} (a coordinate "
+                              f"missing)"] * (readings_dropped > 0)
+    print(f"wrote {args.out}: {_count(n_poses, 'pose')} x {_count(len(markers), 'marker')} "
           f"({', '.join(markers)}), {len(p)} rows, tracker {args.tracker!r}, arm "
           f"{arm.name!r} in {arm.units.length}/{arm.units.angle}"
-          + (f"; --skip-nan dropped {dropped} marker readings of "
-             f"{p.attrs['csv_rows']} CSV rows" if dropped > 0 else ""))
+          + (f"; --skip-nan dropped {' and '.join(skipped)}" if skipped else ""))
     return 0
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'s' * (n != 1)}"
