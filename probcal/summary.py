@@ -34,7 +34,7 @@ def _fmt_len(v_m: float, units: Units) -> str:
     return f"{v_m / units.length_scale:.4g} {units.length}"
 
 
-def summary_text(result: Result, units: Units | None = None, out: str | None = None) -> str:
+def summary_text(result: Result, units: Units | None = None) -> str:
     """Method, measurements, parameters estimated and held, RMS before and after,
     the chi-square test, iterations and time, as a few aligned lines."""
     units = units or result.nominal_arm.units
@@ -118,6 +118,4 @@ def summary_text(result: Result, units: Units | None = None, out: str | None = N
     n_it = int(fit["iterations"])
     lines.append(f"  {n_it} iteration{'' if n_it == 1 else 's'}, {secs['total']:.2f} s "
                  f"({phases})")
-    if out:
-        lines.append(f"  result written to {out}")
     return "\n".join(lines)

@@ -48,7 +48,9 @@ def _common(p) -> None:
                    help="items per Dask task (default: calibrate 1, simulate automatic)")
     p.add_argument("--robust", choices=["huber", "cauchy"],
                    help="per-measurement robust kernel against outliers")
-    p.add_argument("--robust-k", type=positive_float, help="kernel width in whitened units")
+    p.add_argument("--robust-k", type=positive_float, help="kernel width in whitened units "
+                   "(default 1.345 (huber) / 2.385 (cauchy) times sqrt(measurement "
+                   "dimension))")
     p.add_argument("--max-iterations", type=_positive, default=100,
                    help="Levenberg-Marquardt iterations per solve (default 100)")
     p.add_argument("--keep-errors", action="store_true",

@@ -130,8 +130,9 @@ def run(args) -> int:
         tables = outcome.tables(units)
         if tables:
             print(tables)
-        print(summary_text(result, out=args.out))
+        print(summary_text(result))
         print(selection.model_line(result, units))
         if args.predictive_cv:
             print(selection.predictive_line(result.fit["predictive_variance"]))
+        print(f"  result written to {args.out}")
     return 0
