@@ -734,7 +734,8 @@ def select_deflection(dataset: Dataset, rung: Candidate, methods=None, *,
                 r["added"] = True
     info = {"criterion": "validation" if validation is not None else "cross-validation",
             "folds": None if validation is not None else folds, "rung": rung.rung,
-            "candidates": pool, "min_gain": DEFLECTION_MIN_GAIN,
+            "joint_sigma": _num(dataset.sensors.joints["sigma"] / units.angle_scale),
+            "angle_unit": units.angle, "candidates": pool, "min_gain": DEFLECTION_MIN_GAIN,
             "length_unit": units.length, "chosen": chosen, "steps": rows,
             "seconds": time.perf_counter() - t0}
     return best_fit, info
@@ -744,7 +745,9 @@ def deflection_text(info: dict) -> str:
     """The forward selection of :func:`select_deflection` as aligned lines."""
     what = (f"{info['folds']}-fold cross-validation" if info["criterion"] ==
             "cross-validation" else "validation")
-    lines = [f"joint deflection: {what}, model {info['rung']}, a joint added when the "
+    sigma = (f", joint sigma {info['joint_sigma']:.4g} {info['angle_unit']}"
+             if info.get("joint_sigma") is not None else "")   # older fit.yaml: not recorded
+    lines = [f"joint deflection: {what}, model {info['rung']}{sigma}, a joint added when the "
              f"RMSE drops by more than {100 * info['min_gain']:g} %"]
     width = max(len(", ".join(r["joints"]) or "none") for r in info["steps"])
     for r in info["steps"]:

@@ -153,6 +153,11 @@ def test_the_user_path_with_joint_deflection_beats_figaroh_on_every_held_out_ses
     assert rounds[2]["joint_sigma"] == pytest.approx(np.degrees(2.5e-4))
     sel = fit["deflection_selection"]
     assert sel["criterion"] == "validation" and sel["rung"] == "full"
+    # its table is the chosen round's: it says its joint sigma, as the rounds table does
+    assert sel["joint_sigma"] == pytest.approx(rounds[2]["joint_sigma"])
+    from probcal.selection import deflection_text
+    assert deflection_text(sel).splitlines()[0].startswith(
+        "joint deflection: validation, model full, joint sigma 0.01432 deg")
     assert sel["chosen"] == ["arm_6_joint", "arm_3_joint"]
     assert "arm_1_joint" not in sel["candidates"]         # a vertical axis: no moment
     assert fit["model"]["name"] == "full"
