@@ -32,7 +32,7 @@ from probcal.analysis.ranges import count_outside, outside_ranges, ranges_in_uni
 from probcal.analysis.metrics import error_summary, heldout_errors
 from probcal.errors import CalibrationError, DatasetError
 from probcal.model.arm import joints_differ
-from probcal.results import DEFLECTION, load_result
+from probcal.results import DEFLECTION, checked_joint_ranges, load_result
 from probcal.units import Units
 
 UNCERTAINTY = ("stated", "scaled", "cv", "none")
@@ -205,7 +205,7 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
                          "uncertainty leaves out the deflection the rigid part cannot follow")
     ranges = (res.get("fit") or {}).get("joint_ranges")
     if ranges:
-        out.ranges = ranges_in_units(_checked_ranges(ranges, arm, result_path / "fit.yaml"),
+        out.ranges = ranges_in_units(checked_joint_ranges(ranges, arm, result_path / "fit.yaml"),
                                      arm, arm.units, to_si=True)
         names = list(arm.joint_names)
         out.errors["outside_range"] = outside_ranges(out.ranges, names,
@@ -243,25 +243,4 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
     out.errors["mahalanobis2"] = table["mahalanobis2"].to_numpy()
     out.coverage = prediction.coverage(table)
     out.uncertainty, out.variance_factor = uncertainty, s0
-    return out
-
-
-def _checked_ranges(ranges, arm, file) -> dict:
-    """fit.yaml's ``joint_ranges``, or a one-line error naming what is wrong."""
-    if not isinstance(ranges, dict):
-        raise CalibrationError(file, "joint_ranges must map each joint to [min, max]")
-    out = {}
-    for name, pair in ranges.items():
-        if name not in arm.joint_names:
-            raise CalibrationError(file, f"joint_ranges names {name!r}, not a joint of the "
-                                         f"result's arm ({', '.join(arm.joint_names)})")
-        try:
-            lo, hi = (float(v) for v in pair)
-        except (TypeError, ValueError):
-            raise CalibrationError(file, f"joint_ranges.{name} must be [min, max], got "
-                                         f"{pair!r}") from None
-        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
-            raise CalibrationError(file, f"joint_ranges.{name} must be two finite numbers "
-                                         f"with min <= max, got {pair!r}")
-        out[name] = (lo, hi)
     return out

@@ -110,6 +110,77 @@ def write_result(result: Result, path: str | Path, units: Units | None = None) -
     return path
 
 
+def checked_joint_ranges(ranges, arm, file) -> dict:
+    """fit.yaml's ``joint_ranges``, or a one-line error naming what is wrong."""
+    if not isinstance(ranges, dict):
+        raise DatasetError(file, "joint_ranges must map each joint to [min, max]")
+    out = {}
+    for name, pair in ranges.items():
+        if name not in arm.joint_names:
+            raise DatasetError(file, f"joint_ranges names {name!r}, not a joint of the "
+                                         f"result's arm ({', '.join(arm.joint_names)})")
+        try:
+            lo, hi = (float(v) for v in pair)
+        except (TypeError, ValueError):
+            raise DatasetError(file, f"joint_ranges.{name} must be [min, max], got "
+                                         f"{pair!r}") from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+            raise DatasetError(file, f"joint_ranges.{name} must be two finite numbers "
+                                         f"with min <= max, got {pair!r}")
+        out[name] = (lo, hi)
+    return out
+
+
+def _close(a: float, b: float) -> bool:
+    return abs(a - b) <= 1e-9 * max(abs(a), abs(b)) + 1e-300
+
+
+def _check_agreement(out: dict, path: Path) -> None:
+    """The files of one result agree (a DatasetError naming the file otherwise): fit.yaml's
+    units are arm.yaml's; arm.yaml's DH values and deflection.yaml's terms are
+    parameters.csv's estimates; a deflection term's nominal is 0; parameters.csv's std is
+    the root of covariance.csv's diagonal. (Files of two results mixed, or one edited.)"""
+    arm, u = out["arm"], out["arm"].units
+    p = out["parameters"].set_index("name")
+    units = (out.get("fit") or {}).get("units")
+    if units and (units.get("length"), units.get("angle")) != (u.length, u.angle):
+        raise DatasetError(path / "fit.yaml", f"units {units.get('length')}/"
+                                              f"{units.get('angle')} differ from arm.yaml's "
+                                              f"{u.length}/{u.angle}: not the same result")
+    written = dict(zip(arm.param_names, zip(arm.params, arm.param_kinds)))
+    deflection = out.get("deflection")
+    if deflection is not None:
+        names = deflection.names(arm)
+        written.update(zip(names, zip(deflection.values, deflection.kinds() * len(
+            deflection.joints))))
+        nonzero = [n for n in names if n in p.index and p.at[n, "nominal"] != 0]
+        if nonzero:
+            raise DatasetError(path / "parameters.csv", f"{nonzero[0]} has nominal "
+                                                        f"{p.at[nonzero[0], 'nominal']:.6g}; "
+                                                        f"a deflection term's nominal is 0")
+    for name, (value, kind) in written.items():
+        if name not in p.index:
+            continue
+        est = float(p.at[name, "estimate"])
+        if not _close(est * u.scale(kind), value):
+            where = "deflection.yaml" if name.startswith("deflection.") else "arm.yaml"
+            raise DatasetError(path / "parameters.csv",
+                               f"{name}: estimate {est:.10g} {u.name(kind)} but {where} "
+                               f"holds {value / u.scale(kind):.10g} {u.name(kind)}: the files "
+                               f"are not of one result")
+    cov = out.get("covariance")
+    if cov is not None:
+        std = p.loc[cov.index, "std"].to_numpy(float)
+        root = np.sqrt(np.clip(np.diag(cov.to_numpy(float)), 0, None))
+        bad = ~np.isclose(std, root, rtol=1e-6, atol=0)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise DatasetError(path / "parameters.csv",
+                               f"{cov.index[k]}: std {std[k]:.6g} but covariance.csv's "
+                               f"variance gives {root[k]:.6g}: the files are not of one "
+                               f"result")
+
+
 def load_result(path: str | Path, *, frames_required: bool = True,
                 without_deflection: bool = False) -> dict:
     """Read a result folder: arm (Arm, SI), frames (Frames, SI), parameters and covariance
@@ -148,6 +219,10 @@ def load_result(path: str | Path, *, frames_required: bool = True,
         combined = (out.get("fit") or {}).get("combined") or []
         out["prediction_covariance"] = rf.read_covariance(
             path / PREDICTION_COVARIANCE, out["parameters"], combined=combined)
+    _check_agreement(out, path)
+    ranges = (out.get("fit") or {}).get("joint_ranges")
+    if ranges is not None:
+        checked_joint_ranges(ranges, arm, path / "fit.yaml")
     if without_deflection and deflection is not None:
         drop = deflection.names(arm)
         del out["deflection"]

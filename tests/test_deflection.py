@@ -490,3 +490,34 @@ def test_the_reference_is_left_out_where_it_would_move_the_nominal():
     assert np.all(held[:2] == 0) and np.all(held[2:] != 0)
     prior = calibrate(ds, deflection=["j2", "j3"], dh_prior_sigma=(1e-3, 1e-3))
     assert not prior.deflection.reference.any()
+
+
+def test_a_deflection_yaml_that_parameters_csv_does_not_agree_with_is_refused(tmp_path):
+    """deflection.yaml edited (a value, its units) or mixed in from another result is an
+    error naming the file, not a silently wrong prediction; so is a deflection row whose
+    nominal is not 0."""
+    from probcal.errors import DatasetError
+    from probcal.results import load_result, write_result
+    import shutil
+    r = calibrate(simulated(np.random.default_rng(8), 40, C_TRUE, B_TRUE), deflection=["j2"])
+    write_result(r, tmp_path / "R")
+    load_result(tmp_path / "R")                                   # as written: agrees
+    text = (tmp_path / "R" / "deflection.yaml").read_text()
+    data = yaml.safe_load(text)
+    edits = {"value": lambda d: d["joints"]["j2"].update(compliance=50.0),
+             "units": lambda d: d["units"].update(angle="rad")}
+    for what, edit in edits.items():
+        bad = shutil.copytree(tmp_path / "R", tmp_path / what)
+        d = yaml.safe_load(text)
+        edit(d)
+        (bad / "deflection.yaml").write_text(yaml.safe_dump(d))
+        with pytest.raises(DatasetError, match="deflection.j2.compliance.*deflection.yaml "
+                                               "holds.*not of one result"):
+            load_result(bad)
+    bad = shutil.copytree(tmp_path / "R", tmp_path / "nominal")
+    p = pd.read_csv(bad / "parameters.csv")
+    p.loc[p["name"] == "deflection.j2.backlash", "nominal"] = 0.5
+    p.to_csv(bad / "parameters.csv", index=False)
+    with pytest.raises(DatasetError, match="deflection.j2.backlash has nominal 0.5"):
+        load_result(bad)
+    assert data["units"]["angle"] != "rad"      # the units edit changed something
