@@ -528,13 +528,18 @@ class BatchReport:
     failures: list = field(default_factory=list)   # (key, error) of the summary's error rows
     at_limit: list = field(default_factory=list)   # keys of ok rows whose solve hit the limit
 
-    def text(self, shown: int = 10) -> str:
+    def headline(self) -> str:
+        """What ran, what was skipped, how long, where the summary is."""
         what = f"{self.ran} run ({self.ok} ok, {self.errors} error{'s' * (self.errors != 1)})"
         skip = f", {self.skipped} already done" if self.skipped else ""
         fix = f"; repaired {self.repaired} summary line(s)" if self.repaired else ""
-        lines = [f"batch: {self.total} asked, {what}{skip} in {self.seconds:.1f} s"
-                 f"{fix}; summary {self.summary}"]
-        lines += [f"  failed {key}: {error}" for key, error in self.failures[:shown]]
+        return (f"batch: {self.total} asked, {what}{skip} in {self.seconds:.1f} s{fix}; "
+                f"summary {self.summary}")
+
+    def problems(self, shown: int = 10) -> list[str]:
+        """A line per failed row (the first ``shown``), and one naming the fits that
+        stopped at the iteration limit."""
+        lines = [f"  failed {key}: {error}" for key, error in self.failures[:shown]]
         if len(self.failures) > shown:
             lines.append(f"  ... and {len(self.failures) - shown} more (the summary's error "
                          f"column)")
@@ -544,7 +549,10 @@ class BatchReport:
             lines.append(f"  warning: {len(self.at_limit)} stopped at the iteration limit, so "
                          f"their estimates may not be the minimum (summary column "
                          f"iteration_limit; raise --max-iterations): {keys}")
-        return "\n".join(lines)
+        return lines
+
+    def text(self, shown: int = 10) -> str:
+        return "\n".join([self.headline(), *self.problems(shown)])
 
 
 def _plain(x):
@@ -708,6 +716,9 @@ def validation_paths(pattern: str, names: dict[str, Path]) -> dict[str, Path]:
     replaced by the dataset folder's path and ``{name}`` by its name (a pattern with
     neither: one validation dataset for all). ProbcalError for an unknown placeholder, a
     folder that does not exist, or a dataset that would validate itself."""
+    if not pattern.strip():
+        raise ProbcalError(None, "--validation is empty: give a dataset folder or a pattern "
+                                 "with {dataset} or {name}")
     out = {}
     for name, path in names.items():
         try:

@@ -286,11 +286,6 @@ def check_replaceable(path: str | Path, marker: str = "arm.yaml", foreign: tuple
                                      f"another folder")
 
 
-#: the files of a dataset or result folder (FORMAT.md), which a single-file output must not be
-FOLDER_FILES = ("arm.yaml", "frames.yaml", "sensors.yaml", "poses.csv", "circles.csv",
-                "wrenches.csv", "parameters.csv", "covariance.csv", "residuals.csv", "fit.yaml")
-
-
 def _check_parents(path: Path, option: str) -> None:
     """The nearest existing parent of ``path`` must be a folder, not a file."""
     for parent in path.resolve().parents:
@@ -324,15 +319,39 @@ def check_figure_folder(path: str | Path, option: str = "--png") -> None:
     _check_parents(path, option)
 
 
+def owning_folder(path: str | Path, *, arm_yaml_counts: bool = True
+                  ) -> tuple[Path, str, str] | None:
+    """(folder, kind, file) when ``path`` is one of the own files (:data:`DATASET_OWN`,
+    :data:`RESULT_OWN`, truth/ ones included) of a probcal dataset or result folder: one
+    holding a measurement file or parameters.csv (or, with ``arm_yaml_counts``, an
+    arm.yaml); else None."""
+    path = Path(path).absolute()
+    marks = ["parameters.csv", *(f"{k}.csv" for k in MEASUREMENT_FILES)] + \
+        (["arm.yaml"] if arm_yaml_counts else [])
+    # truth/arm.yaml before arm.yaml: the outermost folder is named
+    for rel in sorted(set(DATASET_OWN[0] + RESULT_OWN[0]), key=lambda r: -len(Path(r).parts)):
+        parts = Path(rel).parts
+        if len(path.parts) <= len(parts) or path.parts[-len(parts):] != parts:
+            continue
+        folder = path.parents[len(parts) - 1]
+        if any((folder / m).is_file() for m in marks):
+            return folder, ("result" if (folder / "parameters.csv").is_file()
+                            else "dataset"), rel
+    return None
+
+
 def check_output_file(path: str | Path, option: str = "--out") -> None:
     """Raise DatasetError unless a single output file may be written at ``path``
     (:func:`check_file_target`) and it is not one of the files of a dataset or result
-    folder (evaluate's errors.csv written over a result's parameters.csv, for example)."""
+    folder (evaluate's errors.csv written over a result's parameters.csv or
+    deflection.yaml, or a dataset's truth/arm.yaml, for example)."""
     path = Path(path)
     check_file_target(path, option)
-    if path.name in FOLDER_FILES and (path.parent / "arm.yaml").is_file():
-        raise DatasetError(path, f"{option} would overwrite the {path.name} of the probcal "
-                                 f"folder {path.parent}; write elsewhere")
+    owner = owning_folder(path)
+    if owner is not None:
+        folder, kind, rel = owner
+        raise DatasetError(path, f"{option} would overwrite the {rel} of the probcal {kind} "
+                                 f"folder {folder}; write elsewhere")
 
 
 def check_png_target(path: str | Path, option: str = "--plot", others: dict | None = None
@@ -826,11 +845,13 @@ def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file, 
     stated = stated or f"arm.yaml's ({unit})"
     for (tracker, marker), rows in table.groupby(["tracker", "marker"], sort=False):
         P = rows[["x", "y", "z"]].to_numpy(dtype=float)
-        spread = float(np.linalg.norm(P - P.mean(axis=0), axis=1).max())
+        with np.errstate(over="ignore", invalid="ignore"):     # a 1e308 reading
+            spread = float(np.linalg.norm(P - P.mean(axis=0), axis=1).max())
+            shown = f"up to {spread / s:.4g}" if np.isfinite(spread / s) else "beyond 1e300"
         offset = float(np.linalg.norm(frames.markers.get(str(marker), np.eye(4))[:3, 3]))
         bound = 2.0 * (far + offset)
-        if spread > SPREAD_FACTOR * max(bound, 1e-3):
-            raise DatasetError(file, f"marker {marker!r} positions lie up to {spread / s:.4g} "
+        if not spread <= SPREAD_FACTOR * max(bound, 1e-3):
+            raise DatasetError(file, f"marker {marker!r} positions lie {shown} "
                                      f"{unit} from their centre, but the arm and marker reach "
                                      f"at most {bound / s:.4g} {unit}: positions in another "
                                      f"length unit than {stated}?")

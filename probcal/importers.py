@@ -200,6 +200,17 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
     if len({m.has_orientation for m in mk}) > 1:
         raise DatasetError(path, "either every marker has an orientation (7 columns) or "
                            "none has")
+    owner = {}
+    for m in mk:
+        for c in m.columns:
+            if c in owner and owner[c] != m.name:
+                raise DatasetError(path, f"markers {owner[c]!r} and {m.name!r} both read "
+                                         f"column {c!r}: each marker has its own columns")
+            owner[c] = m.name
+    clash = [c for c in owner if c in joint_cols or c == pose_column]
+    if clash:
+        raise DatasetError(path, f"marker {owner[clash[0]]!r} reads column {clash[0]!r}, "
+                                 f"which is also a joint or pose column")
     needed = joint_cols + [c for m in mk for c in m.columns] + ([pose_column] if pose_column
                                                                 else [])
     missing = [c for c in dict.fromkeys(needed) if c not in raw.columns]

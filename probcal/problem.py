@@ -190,7 +190,9 @@ def _initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
         if tracker in trackers:
             p = marker_offset_given_tracker(T_0n, trackers[tracker], batch.xyz)
         else:
-            trackers[tracker], p = _open_loop_start(arm, batch, T_0n, guess, tracker, marker)
+            others = sum(len(b.xyz) for *_, b, _ in meas.pose_batches) > len(batch.xyz)
+            trackers[tracker], p = _open_loop_start(arm, batch, T_0n, guess, tracker, marker,
+                                                    _poses_file(dataset), others)
         M = np.eye(4)
         M[:3, 3] = p
         if batch.has_orientation:
@@ -243,12 +245,18 @@ def _initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
                          sensor2base=sensor2base, torque_offset=torque_offset)
 
 
-def _open_loop_start(arm, batch, T_0n, guess, tracker, marker):
+def _open_loop_start(arm, batch, T_0n, guess, tracker, marker, file=None, others=False):
     """(base2tracker, marker offset) for one tracker's first marker: the registration
     from a zero offset, from frames.yaml's marker, and frames.yaml's tracker (with its
-    marker, or the offset that fits it); the one with the smallest position error."""
-    if len(batch.xyz) < 3:                 # no guess makes up for that: say so
-        return initial_open_loop_frames(arm, batch.q, batch.xyz)
+    marker, or the offset that fits it); the one with the smallest position error.
+    ``others``: other rows of the file name other trackers or markers (for the message)."""
+    n = len(batch.xyz)
+    if n < 3:                              # no guess makes up for that: say so
+        raise CalibrationError(file, f"tracker {tracker!r} sees marker {marker!r} in {n} "
+                                     f"row{'s' * (n != 1)}: registering a tracker takes at "
+                                     f"least 3 poses" + (" (the other rows name other "
+                                                         "trackers or markers: a mistyped "
+                                                         "name?)" if others else ""))
     marker_guess = guess.markers[marker][:3, 3] if marker in guess.markers else None
     candidates, failure = [], None
     for start in ([None] if marker_guess is None else [None, marker_guess]):
@@ -279,6 +287,10 @@ def _torque_fit(arm, batch, q0, sensor2base):
     r = batch.tau - batch.wrench @ JF
     c = r.mean(axis=0)
     return c, float(np.sum((r - c) ** 2))
+
+
+def _poses_file(dataset):
+    return None if dataset.path is None else dataset.path / "poses.csv"
 
 
 def _circles_file(dataset):

@@ -320,8 +320,13 @@ def test_batch_calibrate_names_failures_and_refuses_what_it_cannot_do(tmp_path, 
     out = tmp_path / "R"
     assert main(["batch", "calibrate", *map(str, data), "--out", str(out), "--workers",
                  "0"]) == 1
-    text = capsys.readouterr().out
-    assert "  failed bad: " in text and "arm.yaml" in text
+    cap = capsys.readouterr()
+    assert "  failed bad: " in cap.err and "arm.yaml" in cap.err      # failures: stderr
+    assert "batch: 2 asked" in cap.out and "failed" not in cap.out
+    assert main(["batch", "calibrate", *map(str, data), "--out", str(out), "--workers",
+                 "0", "--quiet"]) == 1
+    cap = capsys.readouterr()
+    assert cap.out == "" and "  failed bad: " in cap.err              # even with --quiet
     assert main(["batch", "calibrate", str(data[0]), "--out", str(tmp_path / "M"),
                  "--methods", "bogus", "--workers", "0"]) == 2
     assert "unknown method 'bogus'" in capsys.readouterr().err

@@ -3,6 +3,7 @@ a dataset is not overwritten by a result (or a result by a dataset), options are
 before any work, and usage errors are one line too."""
 import shutil
 
+import pandas as pd
 import pytest
 
 from probcal.cli import main
@@ -124,7 +125,18 @@ def test_too_few_poses_say_what_is_wrong(tmp_path, capsys):
     assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "1",
                  "--out", str(tmp_path / "one")]) == 0
     assert main(["calibrate", str(tmp_path / "one"), "--out", str(tmp_path / "r")]) == 2
-    one_line_error(capsys, str(tmp_path / "one"), "at least 3 points (poses)")
+    err = one_line_error(capsys, str(tmp_path / "one" / "poses.csv"), "in 1 row",
+                         "at least 3 poses")
+    assert "mistyped" not in err
+    d = tmp_path / "typo"
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "8",
+                 "--out", str(d)]) == 0
+    table = pd.read_csv(d / "poses.csv")
+    table.loc[3, "tracker"] = "trakcer"
+    table.to_csv(d / "poses.csv", index=False)
+    assert main(["calibrate", str(d), "--out", str(tmp_path / "rt")]) == 2
+    one_line_error(capsys, str(d / "poses.csv"), "tracker 'trakcer' sees marker",
+                   "a mistyped name?")
     assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses", "3",
                  "--out", str(tmp_path / "three")]) == 0
     assert main(["calibrate", str(tmp_path / "three"), "--out", str(tmp_path / "r3")]) == 0
@@ -138,7 +150,7 @@ def test_single_file_outputs_do_not_overwrite_a_folders_files(folders, capsys, t
     (tmp_path / "afile").write_text("x")
     for argv, phrases in (
             (["evaluate", str(R), str(D), "--out", str(R / "parameters.csv")],
-             ["would overwrite the parameters.csv of the probcal folder"]),
+             ["would overwrite the parameters.csv of the probcal result folder"]),
             (["evaluate", str(R), str(D), "--out", str(tmp_path / "afile" / "e.csv")],
              ["is a file"]),
             (["evaluate", str(R), str(D), "--out", str(tmp_path)], ["--out is a directory"]),
@@ -194,6 +206,36 @@ def test_from_urdf_does_not_overwrite_a_dataset_or_results_files(folders, capsys
                        str(D / "frames.yaml")]) == 2
     one_line_error(capsys, "--frames-out would overwrite the frames.yaml of the probcal "
                            "dataset folder")
+    assert snapshot(D) == before_d and snapshot(R) == before_r
+
+
+def test_no_output_overwrites_a_deflection_result_or_a_datasets_truth(tmp_path, capsys):
+    """Every single-file output refuses the files only some folders hold: a result's
+    deflection.yaml and prediction_covariance.csv (even where the result has none yet),
+    a simulated dataset's truth/ files."""
+    from pathlib import Path
+    urdf = Path(__file__).parents[1] / "datasets" / "tiago" / "tiago.urdf"
+    D, R = tmp_path / "D", tmp_path / "R"
+    assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--seed", "1",
+                 "--markers", "3", "--poses", "30", "--out", str(D), "--tool-deflection",
+                 "j2=0.02,0.002"]) == 0
+    assert main(["calibrate", str(D), "--out", str(R), "--deflection", "j2", "--quiet"]) == 0
+    capsys.readouterr()
+    before_d, before_r = snapshot(D), snapshot(R)
+    urdf_args = ["--urdf", str(urdf), "--base", "base_footprint", "--tip",
+                 "wrist_ft_tool_link"]
+    for target, what in ((R / "deflection.yaml", "deflection.yaml of the probcal result"),
+                         (R / "prediction_covariance.csv", "prediction_covariance.csv"),
+                         (D / "truth" / "arm.yaml", "truth/arm.yaml of the probcal dataset "
+                                                    f"folder {D}"),
+                         (D / "truth" / "deflection.yaml", "truth/deflection.yaml")):
+        for argv in (["report", str(R), "--out", str(target), "--quiet"],
+                     ["evaluate", str(R), str(D), "--out", str(target)],
+                     ["design", "--arm", "sarcos5", "--poses", "5", "--out", str(target)],
+                     ["model", "from-urdf", *urdf_args[1:], "--out", str(target)],
+                     ["model", "to-urdf", str(R), *urdf_args, "--out", str(target)]):
+            assert run(argv) == 2, argv
+            one_line_error(capsys, f"would overwrite the {what}")
     assert snapshot(D) == before_d and snapshot(R) == before_r
 
 
@@ -253,6 +295,19 @@ def test_folds_without_cross_validation_is_refused(folders, capsys, extra):
                + extra) == 2
     one_line_error(capsys, "--folds has no effect here")
     assert not (folders / "Rf").exists()
+
+
+@pytest.mark.parametrize("value, phrase", [("SELF", "names the dataset itself"),
+                                           ("", "--validation is empty")])
+def test_validation_must_be_other_poses(folders, capsys, value, phrase):
+    """Scoring the choices on the poses fitted would always prefer the largest model;
+    an empty --validation is not the current folder."""
+    value = str(folders / "." / "D") if value == "SELF" else value
+    for argv in (["calibrate", str(folders / "D"), "--out", str(folders / "Rv")],
+                 ["batch", "calibrate", str(folders / "D"), "--out", str(folders / "Bv")]):
+        assert run(argv + ["--model", "auto", "--validation", value]) == 2, argv
+        one_line_error(capsys, phrase)
+    assert not (folders / "Rv").exists() and not (folders / "Bv" / "summary.csv").exists()
 
 
 def test_a_result_given_as_the_dataset_says_so(folders, capsys):

@@ -145,13 +145,19 @@ def test_nan_marker_error(tmp_path):
     (dict(), "missing columns 'j1', 'j2'"),
     (dict(joint_map={"j1": "a", "j9": "b"}), "'j9', not joints of arm 'two'"),
     (dict(joint_map={"j1": "a", "j2": "b"}, markers=["m=x1,y1,zz"]), "missing columns 'zz'"),
+    (dict(joint_map={"j1": "a", "j2": "b"}, markers=["p1=x1,y1,z1", "p2=x1,y2,z2"]),
+     "markers 'p1' and 'p2' both read column 'x1'"),
+    (dict(joint_map={"j1": "a", "j2": "b"}, markers=["p1=x1,y1,a"]),
+     "marker 'p1' reads column 'a', which is also a joint"),
     (dict(joint_map={"j1": "a", "j2": "b"}, markers=["m=x1,y1,z1", "m=x2,y2,z2"]),
      "duplicate marker names"),
     (dict(joint_map={"j1": "a", "j2": "b"}, pose_column="a"), "must hold integers"),
-    (dict(joint_map={"j1": "a", "j2": "b"}, pose_column="y2"), "repeats an id"),
+    (dict(joint_map={"j1": "a", "j2": "b"}, pose_column="id"), "repeats an id"),
+    (dict(joint_map={"j1": "a", "j2": "b"}, pose_column="y2"),
+     "marker 'p2' reads column 'y2', which is also a joint or pose column"),
 ])
 def test_read_errors(tmp_path, kwargs, match):
-    csv = small_wide(tmp_path)
+    csv = small_wide(tmp_path, id=[4, 5, 4])
     with pytest.raises(DatasetError, match=match) as e:
         read_wide(csv, small_arm(), **kwargs)
     assert str(e.value).startswith(str(csv)) and "\n" not in str(e.value)
@@ -297,3 +303,13 @@ def test_wide_csv_layouts(tmp_path, text, match):
         with pytest.raises(DatasetError, match=match) as e:
             read_wide(csv, small_arm(), joint_map={"j1": "a", "j2": "b"})
         assert "\n" not in str(e.value)
+
+
+def test_a_huge_reading_is_one_error_without_numpy_warnings(tmp_path):
+    import warnings
+    csv = small_wide(tmp_path, x1=[1.0, 1e308, 3.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                 # a RuntimeWarning would fail here
+        with pytest.raises(DatasetError, match="marker 'p1' positions lie beyond 1e300"):
+            import_wide(csv, small_arm(), tmp_path / "D", joint_map={"j1": "a", "j2": "b"},
+                        length_unit="mm")

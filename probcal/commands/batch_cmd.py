@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from probcal.commands.args import plan, positive_float
 from probcal.simulate.profiles import PROFILES
@@ -55,7 +56,8 @@ def _common(p) -> None:
                    help="Levenberg-Marquardt iterations per solve (default 100)")
     p.add_argument("--keep-errors", action="store_true",
                    help="on a re-run, do not retry rows with status error")
-    p.add_argument("--quiet", action="store_true", help="no progress line, no summary")
+    p.add_argument("--quiet", action="store_true", help="no progress line, no summary (failures and warnings "
+                   "still go to stderr)")
 
 
 def register(sub) -> None:
@@ -131,8 +133,11 @@ def _calibrate_options(args) -> dict:
 
 
 def _finish(report, args) -> int:
+    """The headline on stdout (not with --quiet); failures and warnings on stderr, always."""
     if not args.quiet:
-        print(report.text())
+        print(report.headline())
+    for line in report.problems():
+        print(line, file=sys.stderr)
     return 0 if report.failed == 0 else 1
 
 

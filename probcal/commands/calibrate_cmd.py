@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from probcal.commands.args import positive_float, positive_int
 from probcal.errors import ProbcalError
@@ -117,6 +118,14 @@ def run(args) -> int:
         folds=5 if args.folds is None else args.folds, predictive_cv=args.predictive_cv)
     choices.check()                                  # before loading the validation data
     choices.check_folds(args.folds, validation=args.validation is not None)
+    if args.validation is not None and not args.validation.strip():
+        raise ProbcalError(None, "--validation is empty: give a dataset folder")
+    if args.validation is not None and Path(args.validation).resolve() == \
+            Path(args.dataset).resolve():
+        raise ProbcalError(Path(args.validation), "--validation names the dataset itself: "
+                                                  "choices scored on the poses they were "
+                                                  "fitted to prefer the largest model; give "
+                                                  "held-out poses")
     validation = load(args.validation) if args.validation else None
     outcome = ch.calibrate_with(dataset, choices, methods, validation=validation,
                                 progress=None if args.quiet else _progress,

@@ -111,7 +111,7 @@ def check_out(path, option: str, taken: dict) -> Path:
     work when it resolves to one of ``taken`` (description -> path: the inputs and the
     other outputs), is a directory, lies under an existing file or is one of the files of
     a dataset or result folder (a from-urdf --out into a dataset)."""
-    from probcal.dataset import FOLDER_FILES, check_file_target
+    from probcal.dataset import check_file_target, owning_folder
 
     path = Path(path)
     resolved = path.resolve()
@@ -119,12 +119,11 @@ def check_out(path, option: str, taken: dict) -> Path:
         if other is not None and resolved == Path(other).resolve():
             raise ProbcalError(path, f"{option} is {what}; write it to another file")
     check_file_target(path, option)
-    kind = next((what for name, what in (("parameters.csv", "result"), ("poses.csv", "dataset"),
-                                         ("circles.csv", "dataset"), ("wrenches.csv", "dataset"))
-                 if (path.parent / name).is_file()), None)
-    if kind is not None and path.name in FOLDER_FILES:
-        raise ProbcalError(path, f"{option} would overwrite the {path.name} of the probcal "
-                                 f"{kind} folder {path.parent}; write it elsewhere")
+    owner = owning_folder(path, arm_yaml_counts=False)   # a lone arm.yaml may be rewritten
+    if owner is not None:
+        folder, kind, rel = owner
+        raise ProbcalError(path, f"{option} would overwrite the {rel} of the probcal "
+                                 f"{kind} folder {folder}; write it elsewhere")
     return path
 
 
