@@ -331,7 +331,11 @@ def _carry_identifiability(second: Result, first: Result, new: np.ndarray) -> No
     aliases = {k: [h for h in hs if not new[h]]
                for k, hs in (first.identifiability.aliases or {}).items()}
     aliases = {k: hs for k, hs in aliases.items() if hs and second.identifiability.free[k]}
-    combined = [names[k] for k in aliases]
+    estimated = set(second.covariance.index)
+    model = {n: [h for h in hs if not new[h]]
+             for n, hs in (first.identifiability.model_aliases or {}).items()}
+    model = {n: hs for n, hs in model.items() if hs and n in estimated}
+    combined = [names[k] for k in aliases] + list(model)
     if combined:
         p = second.parameters
         mask = p["name"].isin(combined)
@@ -339,7 +343,8 @@ def _carry_identifiability(second: Result, first: Result, new: np.ndarray) -> No
         p.loc[mask, "std"] = np.nan
         keep = [n for n in second.covariance.index if n not in combined]
         second.covariance = second.covariance.loc[keep, keep]
-        for k, hs in aliases.items():
-            fit["held"][names[k]] = first.fit["held"].get(names[k], "")
+        for n in combined:
+            fit["held"][n] = first.fit["held"].get(n, "")
     fit["combined"] = sorted(set(fit.get("combined", [])) | set(combined))
-    second.identifiability = replace(second.identifiability, aliases=aliases)
+    second.identifiability = replace(second.identifiability, aliases=aliases,
+                                     model_aliases=model)

@@ -14,7 +14,10 @@ and a prismatic axis's position are held.
 A kept parameter that a held one's effect needs in order to be represented (its
 least-squares coefficient above ``alias_tol``) absorbs that held parameter's deviation
 from nominal: it is estimated (the calibrated model needs it) but reported as not
-identifiable on its own, with no standard deviation.
+identifiable on its own, with no standard deviation. The same holds for the nuisance
+columns named ``model_columns``, parameters of the model reported like DH ones (the
+joint deflection terms): visited first, they can take the place of DH parameters that
+are then held.
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ class Identifiability:
     singular_values: np.ndarray       # of the scaled Jacobian of kept columns
     tol: float
     aliases: dict = None              # kept index -> held indices it absorbs
+    model_aliases: dict = None        # model nuisance column (or its name) -> held indices
 
     @property
     def separately_identifiable(self) -> np.ndarray:
@@ -51,10 +55,12 @@ class Identifiability:
         left[columns] = self.residual_norms
         aliases = {int(columns[k]): [int(columns[h]) for h in hs]
                    for k, hs in (self.aliases or {}).items()}
+        model_aliases = {k: [int(columns[h]) for h in hs]
+                         for k, hs in (self.model_aliases or {}).items()}
         return Identifiability(free=free, residual_norms=left, nuisance_rank=self.nuisance_rank,
                                nuisance_dim=self.nuisance_dim,
                                singular_values=self.singular_values, tol=self.tol,
-                               aliases=aliases)
+                               aliases=aliases, model_aliases=model_aliases)
 
     def reasons(self, param_names) -> dict[str, str]:
         out = {name: (f"not determined by this data: after the nuisance frames and earlier "
@@ -67,16 +73,25 @@ class Identifiability:
         return out
 
 
+    def model_reasons(self, param_names) -> dict[str, str]:
+        """Why each of :attr:`model_aliases` (by name) has no standard deviation."""
+        return {name: (f"estimated only in combination with "
+                       f"{', '.join(param_names[h] for h in held)} (held at nominal), whose "
+                       f"effect it absorbs: no standard deviation of its own")
+                for name, held in (self.model_aliases or {}).items()}
+
+
 def _unit_columns(A: np.ndarray) -> np.ndarray:
     norms = np.linalg.norm(A, axis=0)
     return A / np.where(norms > 0, norms, 1.0), norms
 
 
 def find_identifiable(A_nuisance: np.ndarray, A_dh: np.ndarray, tol: float = 1e-7,
-                      alias_tol: float = 1e-4) -> Identifiability:
+                      alias_tol: float = 1e-4, model_columns=()) -> Identifiability:
     """Greedy selection of identifiable DH columns, nuisance columns first.
 
-    ``A_nuisance`` (m, k) and ``A_dh`` (m, 4n) are blocks of the whitened Jacobian.
+    ``A_nuisance`` (m, k) and ``A_dh`` (m, 4n) are blocks of the whitened Jacobian;
+    ``model_columns``: indices of nuisance columns checked for absorbing held DH ones.
     Everything below depends on the columns' inner products only, so a tall Jacobian is
     first replaced by the R of its QR (same Gram matrix, k + 4n rows).
     """
@@ -126,6 +141,23 @@ def find_identifiable(A_nuisance: np.ndarray, A_dh: np.ndarray, tol: float = 1e-
         for col, h in enumerate(held):
             for i in np.flatnonzero(np.abs(dh_coef[:, col]) > alias_tol):
                 aliases.setdefault(int(kept_dh[i]), []).append(int(h))
+    model_aliases: dict[int, list[int]] = {}
+    model_columns = [int(c) for c in model_columns]
+    if held and model_columns:
+        # the held columns in the other nuisance columns (an orthonormal basis: frames may
+        # be dependent among themselves), the model columns and the kept DH ones
+        others = np.delete(Un, model_columns, axis=1)
+        Qo = np.zeros((Un.shape[0], 0))
+        if others.shape[1]:
+            Qo, Ro = np.linalg.qr(others)
+            d = np.abs(np.diag(Ro))
+            Qo = Qo[:, d > tol * max(1.0, d.max(initial=0.0))]
+        design = np.hstack([Qo, Un[:, model_columns], Ud[:, free]])
+        coef, *_ = np.linalg.lstsq(design, Ud[:, held], rcond=None)
+        mc = coef[Qo.shape[1]:Qo.shape[1] + len(model_columns)]
+        for col, h in enumerate(held):
+            for i in np.flatnonzero(np.abs(mc[:, col]) > alias_tol):
+                model_aliases.setdefault(model_columns[i], []).append(int(h))
     return Identifiability(free=free, residual_norms=left, nuisance_rank=nuisance_rank,
                            nuisance_dim=A_nuisance.shape[1], singular_values=sv, tol=tol,
-                           aliases=aliases)
+                           aliases=aliases, model_aliases=model_aliases)

@@ -73,7 +73,17 @@ def identify(meas: Measurements, init: InitialValues, *, tol: float = 1e-7, robu
     if hold is not None:
         keep = ~np.asarray(hold, dtype=bool)[dh_columns]
         A_dh, dh_columns = A_dh[:, keep], dh_columns[keep]
-    return find_identifiable(A_nui, A_dh, tol=tol).expand(dh_columns, arm.n_params)
+    # the deflection terms are nuisance columns (visited first) reported as parameters:
+    # checked for absorbing held DH ones, by name
+    terms, start = {}, 0
+    for key, label, _ in full.nuisance_keys:
+        if label == "deflection":
+            names = [n for n, f in zip(meas.deflection.names(arm), meas.deflection.free) if f]
+            terms = {start + i: n for i, n in enumerate(names)}
+        start += full.dims[key]
+    ident = find_identifiable(A_nui, A_dh, tol=tol, model_columns=list(terms))
+    ident.model_aliases = {terms[c]: hs for c, hs in (ident.model_aliases or {}).items()}
+    return ident.expand(dh_columns, arm.n_params)
 
 
 def marginal_covariance(problem: Problem, values, keys: list, file=None) -> np.ndarray:
@@ -291,7 +301,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         parameters = parameters.reset_index(drop=True)
     covariance = pd.DataFrame(cov, index=names, columns=names)
     covariance_all = covariance.copy()
-    aliased = [arm.param_names[k] for k in (ident.aliases or {})]
+    aliased = [arm.param_names[k] for k in (ident.aliases or {})] + \
+        list(ident.model_aliases or {})
     if aliased:
         mask = parameters["name"].isin(aliased)
         parameters.loc[mask, "identifiable"] = False
@@ -345,7 +356,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         "n_estimated": int(len(names)),
         "n_held": int((~ident.free).sum()),
         "held": {**ident.reasons(arm.param_names),
-                 **(meas.deflection.held if meas.deflection is not None else {})},
+                 **(meas.deflection.held if meas.deflection is not None else {}),
+                 **ident.model_reasons(arm.param_names)},
         "seconds": {"identifiability": t_ident - t0, "optimize": t_opt - t_ident,
                     "covariance": t_cov - t_opt, "total": time.perf_counter() - t0},
     }

@@ -80,10 +80,15 @@ def summary_text(result: Result, units: Units | None = None) -> str:
         lines.append(f"  combined: {', '.join(joint)}")
     for _, r in defl.iterrows():
         name = r["name"][len("deflection."):]
+        scale = units.scale(r["kind"])
+        if r["name"] in combined:
+            lines.append(f"  deflection {name}: {r['estimate'] / scale:.4g} "
+                         f"{units.name(r['kind'])}, estimated only in combination with held "
+                         f"DH parameters: no standard deviation of its own")
+            continue
         if not r["identifiable"]:
             lines.append(f"  deflection {name}: held at 0 (not determined by these poses)")
             continue
-        scale = units.scale(r["kind"])
         lines.append(f"  deflection {name}: {r['estimate'] / scale:.4g} +/- "
                      f"{r['std'] / scale:.2g} {units.name(r['kind'])}")
     if fit.get("wrench_span"):

@@ -521,3 +521,29 @@ def test_a_deflection_yaml_that_parameters_csv_does_not_agree_with_is_refused(tm
     with pytest.raises(DatasetError, match="deflection.j2.backlash has nominal 0.5"):
         load_result(bad)
     assert data["units"]["angle"] != "rad"      # the units edit changed something
+
+
+def test_a_deflection_term_that_took_a_held_dh_parameters_place_has_no_std():
+    """The deflection terms are judged before the DH columns; on poses too few to tell
+    them apart, the DH parameters they stand in for are held, so the terms' values depend
+    on those held nominals: reported as estimated in combination, with no std."""
+    from probcal.identifiability import find_identifiable
+    rng = np.random.default_rng(3)
+    frames, dh = rng.normal(size=(30, 4)), rng.normal(size=(30, 3))
+    term = dh[:, 1] + 0.5 * dh[:, 2]                  # a DH combination exactly
+    ident = find_identifiable(np.column_stack([frames, term]), dh, model_columns=[4])
+    assert not ident.free.all() and set(ident.model_aliases) == {4}
+    alone = find_identifiable(np.column_stack([frames, rng.normal(size=30)]), dh,
+                              model_columns=[4])
+    assert ident.free.sum() == 2 and alone.free.all() and not alone.model_aliases
+    # end to end: sarcos5, 3 poses of 3 markers, deflection of j2
+    from probcal.simulate import simulate
+    ds = simulate(resolve_arm("sarcos5"), ["open-loop"], "ideal", 1, poses=3, markers=3,
+                  tool_deflection=(("j2", 0.02, 0.002),))
+    r = calibrate(ds, deflection=["j2"])
+    p = r.parameters.set_index("name")
+    terms = [n for n in p.index if n.startswith("deflection.")]
+    assert terms and not p.loc[terms, "identifiable"].any()
+    assert p.loc[terms, "std"].isna().all() and not set(terms) & set(r.covariance.index)
+    assert set(terms) <= set(r.fit["combined"])
+    assert all("in combination with" in r.fit["held"][n] for n in terms)
