@@ -204,9 +204,17 @@ def _fit_fields(result) -> dict:
 
 
 def is_complete_result(path: str | Path) -> bool:
-    """True when ``path`` is a result folder holding every file write_result writes."""
+    """True when ``path`` is a result folder holding every file write_result writes, and
+    they read back (probcal.results.load_result: a file damaged since is redone)."""
+    from probcal.results import load_result
     path = Path(path)
-    return path.is_dir() and all((path / f).is_file() for f in RESULT_FILES)
+    if not (path.is_dir() and all((path / f).is_file() for f in RESULT_FILES)):
+        return False
+    try:
+        load_result(path)
+    except ProbcalError:
+        return False
+    return True
 
 
 def calibrate_dataset(dataset: str, out: str | None, *, methods=None, robust=None,

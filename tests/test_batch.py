@@ -117,6 +117,11 @@ def test_batch_calibrate_two_ok_one_error_in_process(tmp_path):
     (out / "ds0" / "covariance.csv").unlink()
     rep5 = batch_calibrate(data, out, workers=0, progress=False)
     assert rep5.ran == 1 and is_complete_result(out / "ds0") and len(rows_of(out)) == 3
+    # and so is one whose files no longer read back (damaged since)
+    (out / "ds1" / "fit.yaml").write_text("x: [\n")
+    assert not is_complete_result(out / "ds1")
+    rep6 = batch_calibrate(data, out, workers=0, progress=False)
+    assert rep6.ran == 1 and is_complete_result(out / "ds1") and len(rows_of(out)) == 3
     # other settings in the same folder are refused
     with pytest.raises(ProbcalError, match="other settings.*robust"):
         batch_calibrate(data, out, workers=0, progress=False, robust="huber")
