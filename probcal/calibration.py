@@ -112,11 +112,15 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     if reidentify and meas.methods == ["open-loop"]:
         result = _reidentify(meas, init, result, hold, kwargs)
     before = {k: result.fit[k] for k in ("chi2_measurements_before", "position_rms_before")}
+    start = (meas, init)
     if meas.deflection is not None:
         meas, init, result = _deflection_at_estimate(meas, init, result, kwargs)
     if reweight and len(meas.methods) > 1:
         result = _reweighted(meas, init, result, hold, kwargs)
     result.fit.update(before)                   # "before": at the start, whatever followed
+    if result.fit.get("noise_scale"):           # and whitened as 'after' is, to compare
+        result.fit["chi2_measurements_before_scaled"] = _chi2_at_start(
+            *start, result, kwargs)
     result.fit["joint_ranges"] = joint_ranges(dataset, meas.methods)
     if span_note:
         result.fit["wrench_span"] = span_note
@@ -242,6 +246,17 @@ def _initial_values(dataset: Dataset, meas) -> InitialValues:
         if e.file is None and dataset.path is not None:
             raise CalibrationError(dataset.path, f"starting values: {e.message}") from None
         raise
+
+
+def _chi2_at_start(meas, init, result: Result, kwargs) -> dict:
+    """Chi-square per method at the first solve's start, with the fit's final noise (its
+    noise_scale): the 'before' that compares with the fit's 'after'."""
+    from probcal.graph import build
+    from probcal.solve import chi2_per_method
+    problem = build(scale_noise(meas, result.fit["noise_scale"]), init,
+                    result.identifiability.free, robust=kwargs["robust"],
+                    robust_k=kwargs["robust_k"], dh_prior_sigma=kwargs["dh_prior_sigma"])
+    return {m: float(v) for m, v in chi2_per_method(problem, problem.values).items()}
 
 
 def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,

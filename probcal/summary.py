@@ -41,7 +41,9 @@ def summary_text(result: Result, units: Units | None = None) -> str:
     fit = result.fit
     rows = fit.get("rows_per_method", {})
     dof = fit.get("dof_per_method", rows)      # rows less a measurement's own latent dims
-    before, after = fit["chi2_measurements_before"], fit["chi2_measurements_after"]
+    # a fused fit that rescaled a method's noise: 'before' whitened as 'after' is
+    before = fit.get("chi2_measurements_before_scaled") or fit["chi2_measurements_before"]
+    after = fit["chi2_measurements_after"]
     lines = [f"probcal calibrate: {' + '.join(result.methods)}"
              f"{' (robust ' + fit['robust'] + ')' if fit.get('robust') else ''}"]
     width = max(len(m) for m in result.methods) if result.methods else 8

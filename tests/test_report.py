@@ -328,6 +328,15 @@ def test_a_reweighted_fit_reproduces_its_before(tmp_path):
     ratio = (cpa["before"] ** 2).sum() * fit["noise_scale"]["cpa"] ** 2 / \
         fit["chi2_measurements_before"]["cpa"]
     assert 0.8 < ratio < 1.25, ratio
+    # ... and exactly the 'before' that the table and the CLI summary show (fit.yaml
+    # chi2_measurements_before_scaled): figures, table and summary compare like with like
+    scaled = fit["chi2_measurements_before_scaled"]
+    for m, g in data.residuals.groupby("method"):
+        assert (g["before"] ** 2).sum() == pytest.approx(scaled[m], rel=1e-6), m
+    assert scaled["cpa"] < fit["chi2_measurements_before"]["cpa"] / 25
+    out = tmp_path / "r.html"
+    assert main(["report", str(R), "--dataset", str(D), "--out", str(out), "--quiet"]) == 0
+    assert f"{scaled['cpa']:.4g}" in out.read_text(encoding="utf-8")
 
 
 def test_one_large_change_does_not_flatten_the_others(puma_mm):

@@ -240,7 +240,9 @@ def _fit_section(data, figures) -> str:
                    "squared (measurements, joint-reading priors and any DH prior); under the "
                    "stated sensor noise it follows a χ² distribution with the degrees of "
                    "freedom shown.</p>")
-    before = fit.get("chi2_measurements_before") or {}
+    # whitened as 'after' is (a fused fit's noise scale), as the figures are
+    before = fit.get("chi2_measurements_before_scaled") or \
+        fit.get("chi2_measurements_before") or {}
     after = fit.get("chi2_measurements_after") or {}
     rows_pm = fit.get("rows_per_method") or {}
     dof_pm = fit.get("dof_per_method") or rows_pm
@@ -358,8 +360,10 @@ def _residuals_section(data, figures) -> str:
             "the nominal arm with the nuisance frames (trackers, markers, circles, force "
             "sensor, torque offsets) registered to it by the classical closed forms, in "
             "the same factor graph as the calibration (same held parameters and robust "
-            "kernel); its χ² per method is the table's 'χ² before'. <b>After</b> is "
-            "residuals.csv, at the estimate.</p>")
+            "kernel); its χ² per method is the table's 'χ² before'"
+            + (", both whitened with the fit's rescaled noise (noise_scale), as 'after' is"
+               if data.fit.get("noise_scale") else "")
+            + ". <b>After</b> is residuals.csv, at the estimate.</p>")
     else:
         out.append("<p>After calibration only (residuals.csv); give the dataset "
                    "(<code>--dataset</code>) to see residuals before calibration.</p>")
