@@ -128,6 +128,16 @@ def linear_blocks(problem: Problem):
     return A[:, :n_nui], A[:, n_nui:]
 
 
+def _angles_near(arm: Arm, nominal: Arm) -> Arm:
+    """``arm`` with every angle parameter (theta_offset of a revolute joint, alpha, beta)
+    within half a turn of its nominal: the same kinematics, as a reader expects it (a
+    weakly determined direction can drift by whole turns in LM)."""
+    p, p0 = arm.params, nominal.params
+    angle = np.array([k == "angle" for k in arm.param_kinds])
+    p[angle] = p0[angle] + np.remainder(p[angle] - p0[angle] + np.pi, 2 * np.pi) - np.pi
+    return arm.with_params(p)
+
+
 def pose_param_jacobian(T: np.ndarray) -> np.ndarray:
     """d(x, y, z, roll, pitch, yaw) / d(xi) for T Exp(xi), xi = [omega, v] (6 x 6)."""
     P = gtsam.Pose3(T)
@@ -208,7 +218,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
 
     # --- map tangent covariance to named parameters ------------------------------------
     free_vals = [values.atVector(k) if k is not None else None for k in problem.dh_keys]
-    cal_arm = arm.with_params(problem.layout.full_params(free_vals))
+    cal_arm = _angles_near(arm.with_params(problem.layout.full_params(free_vals)), meas.arm)
     nominal_params, cal_params = meas.arm.params, cal_arm.params
     names, kinds, nominal, estimate, blocks = [], [], [], [], []
     nominal_frames = nominal_frames or {}

@@ -279,3 +279,22 @@ def test_a_solve_stopped_at_the_iteration_limit_says_so(tmp_path, capsys):
     assert main(["calibrate", str(D), "--out", str(tmp_path / "S"), "--no-reweight"]) == 0
     assert "iteration limit" not in capsys.readouterr().out
     assert read_yaml(tmp_path / "S" / "fit.yaml")["iteration_limit"] is False
+
+
+def test_estimated_angles_are_written_within_half_a_turn_of_nominal():
+    """LM may move a weakly determined direction by whole turns (TIAGo's arm_1 offset read
+    -437.6 deg); the result gives the same kinematics within half a turn of nominal."""
+    from probcal.solve import _angles_near
+    arm = builtin_arm("puma560")
+    p = arm.params.copy()
+    kinds = np.array(arm.param_kinds)
+    p[0] += np.radians(-437.6)          # j1.theta_offset
+    p[3] += np.radians(361.0)           # j1.alpha
+    turned = arm.with_params(p)
+    near = _angles_near(turned, arm)
+    d = near.params - arm.params
+    assert np.all(np.abs(d[kinds == "angle"]) <= np.pi)
+    assert np.degrees(d[0]) == pytest.approx(-77.6) and np.degrees(d[3]) == pytest.approx(1.0)
+    np.testing.assert_array_equal(near.params[kinds == "length"], p[kinds == "length"])
+    q = np.random.default_rng(0).uniform(-2, 2, (10, arm.n))
+    np.testing.assert_allclose(kin.forward(near, q), kin.forward(turned, q), atol=1e-12)
