@@ -246,3 +246,21 @@ def test_a_robust_fits_variance_factor_is_called_what_it_is(folders, tmp_path):
     assert not any("robust" in n for n in plain.notes)
     assert not any("robust" in n for n in evaluate(tmp_path / "robust", load(test),
                                                     uncertainty="stated").notes)
+
+
+def test_the_library_prediction_uses_the_fits_joint_sigma_as_evaluate_does(folders, tmp_path):
+    """predict_positions given a dataset's own sensors predicts with the joint noise the fit
+    was made with (--joint-sigma), as probcal evaluate does; not with the file's."""
+    from probcal.analysis import prediction as pr
+    root, train, test, result = folders
+    R = tmp_path / "R"
+    assert main(["calibrate", str(train), "--out", str(R), "--joint-sigma", "0.05deg",
+                 "--quiet"]) == 0
+    model, held = pr.load_result_model(R), load(test)
+    table = pr.predict_positions(model, held.poses, sensors=held.sensors,
+                                 variance_factor=model.variance_factor)
+    ev = evaluate(R, held)
+    np.testing.assert_allclose(table["sigma"], ev.errors["sigma"], rtol=1e-12)
+    stated = pr.predict_positions(model, held.poses, sensors=held.sensors,
+                                  variance_factor=model.variance_factor, fit_joint_sigma=False)
+    assert (stated["sigma"] < table["sigma"]).all()    # the stated joint sigma is smaller

@@ -285,6 +285,12 @@ def test_repeat_differences_recover_a_session_shift():
     assert (pr.posture_groups(train_q, q) == "repeated").nonzero()[0].tolist() == [0, 1, 2]
     none = pr.repeat_differences(train_q, train_y, q[3:], y[3:])
     assert len(none["rows"]) == 0 and np.isnan(none["rms"]) and np.isnan(none["shift"]).all()
+    # a poses table's rows (several markers per posture) are refused, not scored as one
+    with pytest.raises(ValueError, match="one marker's rows"):
+        pr.repeat_differences(np.repeat(train_q, 2, axis=0), np.repeat(train_y, 2, axis=0),
+                              q, y)
+    with pytest.raises(ValueError, match=r"expected \(4, 3\)"):
+        pr.repeat_differences(train_q, train_y, q, y[:3])
 
 
 def test_plot_coverage_writes_a_png(tmp_path):

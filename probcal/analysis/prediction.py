@@ -151,14 +151,24 @@ def noise_covariance(result, q, tracker: str, marker: str, position_sigma: float
 
 
 def predict_positions(result, poses: pd.DataFrame, *, sensors=None,
-                      variance_factor: float = 1.0, include_noise: bool = True) -> pd.DataFrame:
+                      variance_factor: float = 1.0, include_noise: bool = True,
+                      fit_joint_sigma: bool = True) -> pd.DataFrame:
     """Predicted position, its covariance and the error of every row of a poses table.
 
-    ``sensors``: a dataset.Sensors for the measurement noise (None: parameter part only).
+    ``result``: a :class:`probcal.solve.Result` or a :class:`ResultModel`
+    (:func:`load_result_model`); ``poses``: a dataset's poses table (SI). ``sensors``: a
+    dataset.Sensors for a new measurement's noise (None: the parameter part only); with
+    ``fit_joint_sigma`` its revolute joint sigma is replaced by the one the fit was made
+    with (fit.yaml ``joint_sigma``, from ``--joint-sigma``), as ``probcal evaluate`` does.
     Columns: pose, tracker, marker, x, y, z (predicted), ex, ey, ez (predicted minus
     measured), c00..c22 (covariance, m^2), sigma (sqrt(trace / 3)), mahalanobis2.
     """
     arm = result.arm
+    fitted = (getattr(result, "fit", None) or {}).get("joint_sigma")
+    if sensors is not None and fit_joint_sigma and fitted is not None:
+        from dataclasses import replace
+        sensors = replace(sensors, joints={**sensors.joints,
+                                           "sigma": float(fitted) * arm.units.angle_scale})
     cov = _covariance(result).to_numpy(float)
     s2 = float(variance_factor) ** 2
     out = []
@@ -234,8 +244,18 @@ def repeat_differences(train_q, train_y, q, y, *, repeat_tol: float = 0.01) -> d
     Returns ``rows`` (indices into q), ``train_rows``, ``diff`` (K, 3), ``shift`` (3,) (their
     mean: a shift of the whole session against the training one) and ``rms`` (the RMS
     norm of ``diff``): what a model that reproduced the training session exactly would
-    score on these postures, the floor of any calibration fitted to it."""
+    score on these postures, the floor of any calibration fitted to it. One marker's
+    rows: a ValueError when the readings and positions differ in length or a session
+    repeats a posture row for row (several markers per posture)."""
+    train_q, q = np.atleast_2d(np.asarray(train_q, float)), np.atleast_2d(np.asarray(q, float))
     train_y, y = np.asarray(train_y, float), np.asarray(y, float)
+    for what, Q, Y in (("training", train_q, train_y), ("held-out", q, y)):
+        if Y.shape != (len(Q), 3):
+            raise ValueError(f"the {what} positions are {Y.shape}, expected ({len(Q)}, 3): "
+                             f"one row per posture")
+        if len(np.unique(Q, axis=0)) < len(Q):
+            raise ValueError(f"the {what} readings repeat a posture exactly: pass one "
+                             f"marker's rows (a poses table has a row per marker)")
     near, dist = _nearest_posture(train_q, q)
     rows = np.flatnonzero(dist <= repeat_tol)
     diff = y[rows] - train_y[near[rows]]
@@ -249,11 +269,10 @@ def plot_coverage(tables: dict, path, title: str = "") -> Path:
     """PNG: predicted 1-sigma (sqrt(trace C / 3)) against the actual error norm per held-
     out row, and the empirical CDF of the Mahalanobis distance against chi(3)'s.
     ``tables``: label -> table of :func:`predict_positions`."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure          # no pyplot: the caller's backend stays
 
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4.2))
+    fig = Figure(figsize=(10, 4.2))
+    a1, a2 = fig.subplots(1, 2)
     smax = emax = 0.0
     for label, t in tables.items():
         err = 1e3 * np.sqrt(t["ex"] ** 2 + t["ey"] ** 2 + t["ez"] ** 2)
