@@ -92,7 +92,10 @@ def read_arm_file(path) -> Arm:
 
 
 def resolve_arm(name_or_path) -> Arm:
-    """A built-in arm by name, or the arm of an ``arm.yaml`` path (see module docstring)."""
+    """A built-in arm by name, or the arm of an ``arm.yaml`` path (see module docstring);
+    an :class:`Arm` is returned as it is."""
+    if isinstance(name_or_path, Arm):
+        return name_or_path
     if isinstance(name_or_path, Path):
         return read_arm_file(name_or_path)
     s = str(name_or_path)

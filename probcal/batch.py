@@ -775,17 +775,23 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     by cross-validation over its poses, or on its ``validation`` dataset: a pattern
     (:func:`validation_paths`, e.g. ``"{dataset}-holdout"``). See the module doc."""
     out = Path(out)
+    if isinstance(datasets, (str, Path)):
+        datasets = [datasets]            # one folder, not its path's characters
     names = dataset_names(datasets)
     missing = [p for p in names.values() if not p.exists()]
     if missing:                      # a typo: refused before the folder or Dask is touched
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
         raise ProbcalError(missing[0], f"dataset folder does not exist{more}")
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
     methods = list(methods) if methods else None
     from probcal.graph import METHODS
     unknown = [m for m in methods or [] if m not in METHODS]
     if unknown:                      # before the folder records them as its settings
         raise ProbcalError(None, f"unknown method {', '.join(map(repr, unknown))} (use any "
                                  f"of {', '.join(METHODS)})")
+    from probcal.calibration import check_robust
+    check_robust(robust, robust_k)       # before the folder records them
     choices = choice_texts(validation=validation is not None, **(choices or {}))
     valid = {} if validation is None else validation_paths(validation, names)
     settings = {"methods": methods, "robust": robust, "robust_k": robust_k,
@@ -854,6 +860,8 @@ def _check_options(simulate_options: dict, calibrate_options: dict) -> None:
     if unknown:
         raise ProbcalError(None, f"unknown calibrate options {unknown} (known: "
                                  f"{', '.join(sorted(allowed))})")
+    from probcal.calibration import check_robust
+    check_robust(calibrate_options.get("robust"), calibrate_options.get("robust_k"))
 
 
 def seed_folder(out: str | Path, seed: int) -> Path:
@@ -878,6 +886,9 @@ def batch_simulate(arm: Arm, methods, out: str | Path, *, profile: str = "ideal"
     methods = parse_methods(methods)
     if profile not in PROFILES:
         raise ProbcalError(None, f"unknown profile {profile!r} (use one of: {', '.join(PROFILES)})")
+    if isinstance(seeds, (int, np.integer)) or isinstance(seeds, str):
+        raise ProbcalError(None, f"seeds must be a list or range of integers (parse_seeds "
+                                 f"reads '0:100'), got {seeds!r}")
     seeds = [int(s) for s in seeds]
     if len(set(seeds)) != len(seeds):
         raise ProbcalError(None, "seeds repeat")

@@ -24,7 +24,7 @@ import numpy as np
 
 from probcal.analysis.ranges import joint_ranges
 from probcal.classic.jmm import wrench_directions
-from probcal.dataset import Dataset
+from probcal.dataset import Dataset, as_dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
 from probcal.model.deflection import DOWN, Deflection, deflection_joints, with_determined_terms
@@ -84,8 +84,8 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     direction in frame 0 (default -z).
     """
     t0 = time.perf_counter()
-    if robust_k is not None and not (np.isfinite(robust_k) and robust_k > 0):
-        raise CalibrationError(None, f"robust_k must be a finite number above 0, got {robust_k}")
+    dataset = as_dataset(dataset)
+    check_robust(robust, robust_k)
     meas = measurements(dataset, methods)
     meas.wrench_span, span_note = _wrench_span(meas, wrench_span)
     if start is not None and meas.methods == ["open-loop"]:
@@ -156,6 +156,21 @@ def starting_deflection(dataset, meas, init, joints: tuple, gravity=None, pinned
     q = pose_readings(meas)
     model = model.centred(init.arm, q, skip=pinned)
     return model, model.regressor(init.arm, q)
+
+
+def check_robust(robust, robust_k) -> None:
+    """A CalibrationError unless ``robust`` is None or a kernel of
+    :data:`probcal.graph.ROBUST_KERNELS` and ``robust_k`` None or a finite number > 0."""
+    from probcal.graph import ROBUST_KERNELS
+    if robust is not None and robust not in ROBUST_KERNELS:
+        raise CalibrationError(None, f"unknown robust kernel {robust!r} (use "
+                                     f"{' or '.join(ROBUST_KERNELS)})")
+    if robust_k is None:
+        return
+    if isinstance(robust_k, bool) or not isinstance(robust_k, (int, float, np.number)) or \
+            not (np.isfinite(robust_k) and robust_k > 0):
+        raise CalibrationError(None, f"robust_k must be a finite number above 0, got "
+                                     f"{robust_k!r}")
 
 
 def pose_readings(meas) -> np.ndarray:

@@ -73,7 +73,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from probcal.errors import DatasetError
+from probcal.errors import DatasetError, ProbcalError
 from probcal.model.arm import Arm, joint_scales, joints_differ
 from probcal.spatial import matrix_to_rpy, pose_to_transform
 from probcal.units import Units, UnitError
@@ -989,6 +989,17 @@ def load_arm(file: str | Path, units: Units | None = None) -> Arm:
         return Arm.from_dict(data)
     except ValueError as e:                       # ModelError, UnitError
         raise DatasetError(file, str(e)) from None
+
+
+def as_dataset(data, what: str = "dataset") -> "Dataset":
+    """``data`` itself when a :class:`Dataset`, the folder it names (:func:`load`) when a
+    path; anything else is a ProbcalError (library callers pass either)."""
+    if isinstance(data, Dataset):
+        return data
+    if isinstance(data, (str, Path)):
+        return load(data)
+    raise ProbcalError(None, f"{what}: expected a Dataset or a dataset folder path, got "
+                             f"{type(data).__name__}")
 
 
 def load(path: str | Path) -> Dataset:

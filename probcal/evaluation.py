@@ -30,7 +30,8 @@ import pandas as pd
 from probcal.analysis import prediction
 from probcal.analysis.ranges import count_outside, outside_ranges, ranges_in_units
 from probcal.analysis.metrics import error_summary, heldout_errors
-from probcal.errors import CalibrationError, DatasetError
+from probcal.dataset import as_dataset
+from probcal.errors import CalibrationError, DatasetError, ProbcalError
 from probcal.model.arm import joints_differ
 from probcal.results import DEFLECTION, checked_joint_ranges, load_result
 from probcal.units import Units
@@ -83,14 +84,8 @@ class Evaluation:
         if self.coverage is not None:
             c = self.coverage
             m, t = c["mahalanobis"], c["target"]
-            if self.uncertainty == "stated":
-                label = "stated noise"
-            elif self.uncertainty == "cv":
-                label = (f"scaled by s0 = {self.variance_factor:.3g} times the cross-validated "
-                         f"factor {self.predictive_factor:.3g}")
-            else:
-                label = f"scaled by the fit's variance factor s0 = {self.variance_factor:.3g}"
-            lines.append(f"predicted uncertainty ({label}), {c['n']} positions:")
+            lines.append(f"predicted uncertainty ({self.uncertainty_label()}), {c['n']} "
+                         f"positions:")
             lines.append("  within 1 / 2 / 3 sigma (3-D): " + " / ".join(
                 f"{100 * m[k]:.0f} %" for k in (1, 2, 3)) + "   (honest: " + " / ".join(
                 f"{100 * t[k]:.1f} %" for k in (1, 2, 3)) + ")")
@@ -114,7 +109,17 @@ class Evaluation:
                       "outside them": e[e["outside_range"] != ""]}
         else:
             tables = {"held-out positions": e}
-        return prediction.plot_coverage(tables, path, title=title)
+        return prediction.plot_coverage(tables, path, title=f"{title}\n{self.uncertainty_label()}"
+                                        if title else self.uncertainty_label())
+
+    def uncertainty_label(self) -> str:
+        """Which predicted covariance the coverage uses, in words."""
+        if self.uncertainty == "stated":
+            return "stated noise"
+        if self.uncertainty == "cv":
+            return (f"scaled by s0 = {self.variance_factor:.3g} times the cross-validated "
+                    f"factor {self.predictive_factor:.3g}")
+        return f"scaled by the fit's variance factor s0 = {self.variance_factor:.3g}"
 
     def range_summary(self) -> dict | None:
         """Poses inside and outside the calibrated joint ranges: ``poses_outside``,
@@ -166,7 +171,12 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
     'none'. ``without_deflection``: the folder's arm.yaml and frames.yaml alone, its
     deflection.yaml ignored (what a tool reading only FORMAT.md's files predicts)."""
     if uncertainty not in UNCERTAINTY:
-        raise ValueError(f"uncertainty must be one of {UNCERTAINTY}, got {uncertainty!r}")
+        raise ProbcalError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, got "
+                                 f"{uncertainty!r}")
+    if not isinstance(result_path, (str, Path)):
+        raise ProbcalError(None, f"evaluate reads a result folder: give its path, not a "
+                                 f"{type(result_path).__name__}")
+    dataset = as_dataset(dataset)
     result_path = Path(result_path)
     if without_deflection and not (result_path / DEFLECTION).is_file():
         raise CalibrationError(result_path / DEFLECTION, "missing: --without-deflection "

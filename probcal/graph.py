@@ -36,6 +36,7 @@ from probcal.model import kinematics as kin
 from probcal.model.arm import Arm
 
 METHODS = ("open-loop", "cpa", "jmm")
+ROBUST_KERNELS = ("huber", "cauchy")
 #: JMM: every trial in one factor with its latents (true wrench, or lam for n < 6)
 #: profiled out (probcal.factors.wrench._Profile), with or without a robust kernel. False
 #: builds the reference graph with the latents as variables, WRENCH_CHUNK trials a factor:

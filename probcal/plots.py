@@ -8,10 +8,8 @@ from pathlib import Path
 
 def save_png_atomic(fig, path, dpi: int = 110) -> Path:
     """Save ``fig`` as PNG to a temporary sibling of ``path`` (missing parent folders
-    created), then move it into place. Closes the figure. Returns ``path``; an OSError is
-    a one-line DatasetError."""
-    import matplotlib.pyplot as plt
-
+    created), then move it into place. Closes the figure (when pyplot made it). Returns
+    ``path``; an OSError is a one-line DatasetError."""
     from probcal.errors import DatasetError
 
     path = Path(path)
@@ -23,6 +21,8 @@ def save_png_atomic(fig, path, dpi: int = 110) -> Path:
     except OSError as e:
         raise DatasetError(path, f"cannot write: {e.strerror or e}") from None
     finally:
-        plt.close(fig)
+        if getattr(fig.canvas, "manager", None) is not None:   # a pyplot figure
+            import matplotlib.pyplot as plt
+            plt.close(fig)
         tmp.unlink(missing_ok=True)
     return path

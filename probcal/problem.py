@@ -35,11 +35,17 @@ from probcal.spatial import invert_transform, make_transform, quat_to_matrix
 
 
 def select_methods(dataset: Dataset, methods=None) -> list[str]:
-    """The methods to use: all present by default; an absent one asked for is an error."""
+    """The methods to use: all present by default; an absent one asked for is an error.
+    ``methods``: a list of names, or one comma-separated string ("open-loop,cpa")."""
     present = dataset.methods
     if methods is None:
         return present
     file = dataset.path
+    if isinstance(methods, str):
+        methods = [m.strip() for m in methods.split(",") if m.strip()]
+    if not len(methods):
+        raise CalibrationError(file, f"no method asked for (use any of {', '.join(METHODS)}, "
+                                     f"or None for every method present)")
     out = []
     for m in methods:
         if m not in METHODS:

@@ -444,6 +444,9 @@ def calibrate_model(dataset: Dataset, model: str = "full", methods=None, *,
     """
     if model not in MODELS:
         raise ProbcalError(None, f"unknown model {model!r} (use {', '.join(MODELS)})")
+    from probcal.dataset import as_dataset
+    dataset = as_dataset(dataset)
+    validation = None if validation is None else as_dataset(validation, "validation")
     t0 = time.perf_counter()
     units = dataset.arm.units
     selection = None

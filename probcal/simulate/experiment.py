@@ -79,6 +79,13 @@ class Options:
         def need(ok, what):
             if not ok:
                 raise ProbcalError(None, f"simulate: {what}")
+        for name in ("poses", "markers", "cpa_points", "jmm_repeats", "candidates"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, np.integer)) and not isinstance(v, bool),
+                 f"{name} must be an integer, got {v!r}")
+        need(self.units is None or isinstance(self.units, Units),
+             f"units must be a probcal.units.Units (e.g. Units('mm', 'deg')), got "
+             f"{self.units!r}")
         need(self.poses >= 1, f"poses must be at least 1, got {self.poses}")
         need(self.markers >= 1, f"markers must be at least 1, got {self.markers}")
         need(self.cpa_points >= 3, f"cpa_points must be at least 3, got {self.cpa_points}")
@@ -93,6 +100,9 @@ class Options:
              "manufacturing error sigmas must be >= 0")
         need(self.nominal_frames in ("rough", "none"),
              f"nominal_frames must be 'rough' or 'none', got {self.nominal_frames!r}")
+        if self.sigmas is not None:
+            from probcal.simulate.profiles import check_sigmas
+            check_sigmas(self.sigmas)
         if self.configurations is not None:
             q = np.asarray(self.configurations, dtype=float)
             need(q.ndim == 2 and len(q) >= 1, "configurations must be an (N, n) array of "
@@ -151,6 +161,10 @@ def simulate_holdout(arm: Arm, methods=METHODS, profile: str = "ideal", seed: in
 
 
 def _simulate(arm, methods, profile, seed, holdout: int, options: dict):
+    from probcal.arms import resolve_arm
+    arm = resolve_arm(arm)                    # a built-in name or arm.yaml path too
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ProbcalError(None, f"simulate: seed must be an integer >= 0, got {seed!r}")
     opts = _options({**PROFILE_DEFAULTS.get(profile, {}), **options})
     methods = parse_methods(methods)
     if profile not in PROFILES:

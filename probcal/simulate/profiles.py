@@ -117,10 +117,35 @@ def torque_full_scale(arm: Arm, torque: float, force: float) -> np.ndarray:
     return 10.0 * np.where(arm.revolute_mask, torque, force)
 
 
+def check_sigmas(sigmas: dict) -> None:
+    """``sigmas`` has IDEAL_SIGMAS' sections and keys only, each a number >= 0 (a typo
+    would otherwise keep the default noise without a word)."""
+    from probcal.errors import ProbcalError
+    if not isinstance(sigmas, dict):
+        raise ProbcalError(None, f"simulate: sigmas must be a mapping like "
+                                 f"{{'poses': {{'position_sigma': 1e-4}}}}, got {sigmas!r}")
+    for section, values in sigmas.items():
+        if section not in IDEAL_SIGMAS:
+            raise ProbcalError(None, f"simulate: unknown sigmas section {section!r} (use "
+                                     f"{', '.join(IDEAL_SIGMAS)})")
+        if not isinstance(values, dict):
+            raise ProbcalError(None, f"simulate: sigmas[{section!r}] must be a mapping of "
+                                     f"{', '.join(IDEAL_SIGMAS[section])}")
+        for key, v in values.items():
+            if key not in IDEAL_SIGMAS[section]:
+                raise ProbcalError(None, f"simulate: unknown sigmas[{section!r}] key {key!r} "
+                                         f"(use {', '.join(IDEAL_SIGMAS[section])})")
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or \
+                    not (np.isfinite(v) and v >= 0):
+                raise ProbcalError(None, f"simulate: sigmas[{section!r}][{key!r}] must be a "
+                                         f"number >= 0, got {v!r}")
+
+
 def make_devices(profile: str, arm: Arm, full_scale, sigmas: dict | None = None) -> Devices:
     """The devices of ``profile`` for ``arm``; ``sigmas`` overrides the ideal profile's
     ``IDEAL_SIGMAS`` (same layout, SI; missing keys keep their defaults)."""
     if profile == "ideal":
+        check_sigmas(sigmas or {})
         s = {k: {**v, **((sigmas or {}).get(k) or {})} for k, v in IDEAL_SIGMAS.items()}
         w = s["wrenches"]
         return Devices(profile, S.GaussianTracker(name="tracker", **s["poses"]),
