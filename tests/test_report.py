@@ -358,3 +358,29 @@ def test_one_large_change_does_not_flatten_the_others(puma_mm):
     assert hi <= 1.2 * others * s and lo >= -1.2 * others * s     # the others' scale
     texts = [t.get_text() for t in ax[0].texts]
     assert texts == [f"{1e3 * others * s:.3g} ± {2 * p.loc[lengths[0], 'std'] * s:.2g}"]
+
+
+def test_the_model_choice_is_in_the_report(tmp_path, puma_mm):
+    """A fit whose model, joint sigma and deflection calibrate chose on held-out data shows
+    what won and on what (the CLI's tables, and the validation error on a card); a plain
+    fit has no such section."""
+    data, valid, R = tmp_path / "D", tmp_path / "D-holdout", tmp_path / "R"
+    assert main(["simulate", "--arm", "puma560", "--methods", "open-loop", "--seed", "7",
+                 "--poses", "30", "--markers", "2", "--holdout", "20", "--out", str(data),
+                 "--tool-deflection", "j2=0.02,0.002"]) == 0
+    assert main(["calibrate", str(data), "--out", str(R), "--quiet", "--model", "auto",
+                 "--validation", str(valid), "--joint-sigma", "auto", "--deflection",
+                 "auto"]) == 0
+    fit = read_yaml(R / "fit.yaml")
+    out = tmp_path / "r.html"
+    assert main(["report", str(R), "--out", str(out), "--quiet"]) == 0
+    page = out.read_text(encoding="utf-8")
+    assert '<section id="choices">' in page and 'href="#choices"' in page
+    for heading in ("Joint-reading sigma", "Model ladder", "Joint deflection"):
+        assert heading in page
+    rmse = fit["validation"]["position_rmse"]
+    assert f"{rmse:.4g}" in page and fit["model"]["label"] in page
+    assert "chosen" in page and "added" in page
+    plain = tmp_path / "plain.html"
+    assert main(["report", str(puma_mm[1]), "--out", str(plain), "--quiet"]) == 0
+    assert 'id="choices"' not in plain.read_text(encoding="utf-8")

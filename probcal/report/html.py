@@ -73,9 +73,12 @@ window.addEventListener('load', function () {
 """
 
 STATUS = {"estimated": "yes", "held": "no, held", "combined": "no, combined"}
-SECTIONS = (("fit", "Fit"), ("parameters", "Parameters"), ("residuals", "Residuals"),
-            ("identifiability", "Identifiability"), ("correlation", "Correlation"),
-            ("truth", "Truth"))
+SECTIONS = (("fit", "Fit"), ("choices", "Model choice"), ("parameters", "Parameters"),
+            ("residuals", "Residuals"), ("identifiability", "Identifiability"),
+            ("correlation", "Correlation"), ("truth", "Truth"))
+#: fit.yaml entries that calibrate's choices write (the "Model choice" section's sources)
+CHOICE_KEYS = ("model_selection", "joint_sigma_selection", "deflection_selection",
+               "choice_rounds", "validation")
 
 
 def _e(x) -> str:
@@ -187,6 +190,14 @@ def _cards(data) -> str:
         mm = data.units.length_scale * 1e3          # fit.yaml lengths are in the result's unit
         cards.append(("open-loop position RMS", f"{b * mm:.3g} → {a * mm:.3g} mm",
                       "nominal arm → calibrated arm"))
+    if any(fit.get(k) for k in CHOICE_KEYS):
+        label = (fit.get("model") or {}).get("label", "full")
+        defl = (fit.get("deflection_selection") or {}).get("chosen")
+        val = fit.get("validation")
+        cards.append(("model", _e(label + (" + deflection" if defl else "")),
+                      (f"validation RMSE {_num(val['position_rmse'], '.4g')} "
+                       f"{_e(val.get('length_unit', ''))}" if val else "chosen by "
+                       "cross-validation") + ' (<a href="#choices">choices</a>)'))
     p = data.parameters
     dh = p[p["group"] == "dh"]
     n = dh["status"].value_counts()
@@ -211,6 +222,80 @@ def _cards(data) -> str:
     return '<div class="cards">' + "".join(
         f'<div class="card"><div class="label">{_e(l)}</div><div class="value">{v}</div>'
         f'<div class="sub">{s}</div></div>' for l, v, s in cards) + "</div>"
+
+
+def _how_chosen(entry: dict) -> str:
+    if entry.get("criterion") == "cross-validation":
+        return f"Scored by {entry.get('folds')}-fold cross-validation over the training poses"
+    return "Scored on the validation dataset"
+
+
+def _choices_section(data) -> str:
+    """What calibrate chose and on what (fit.yaml model_selection, joint_sigma_selection,
+    deflection_selection, choice_rounds, validation): the tables the CLI prints."""
+    fit = data.fit
+    if not any(fit.get(k) for k in CHOICE_KEYS):
+        return ""
+    out = ['<section id="choices"><h2>Model choice</h2>']
+    label = (fit.get("model") or {}).get("label", "full")
+    defl = (fit.get("deflection_selection") or {}).get("chosen")
+    sentence = f"The fitted model is <b>{_e(label)}</b>"
+    if defl:
+        sentence += f" with the deflection of {_e(', '.join(defl))}"
+    val = fit.get("validation")
+    if val:
+        sentence += (f"; on the validation dataset <code>{_e(val['dataset'])}</code> its RMS "
+                     f"marker position error is <b>{_num(val['position_rmse'], '.4g')} "
+                     f"{_e(val.get('length_unit', ''))}</b> ({val.get('rows')} rows)")
+    out.append(f"<p>{sentence}. Each choice below was scored on poses the fit did not see; "
+               f"the smallest error wins.</p>")
+    js = fit.get("joint_sigma_selection")
+    if js:
+        au = js.get("angle_unit", "")
+        rows = [[f"{_num(c['joint_sigma'], '.4g')} {_e(au)}" + (" (stated)" if c.get("stated")
+                                                                  else ""),
+                 _num(c.get("score_rmse"), ".4g"), "chosen" if c.get("chosen") else ""]
+                for c in js.get("candidates", [])]
+        out.append(f"<h3>Joint-reading sigma</h3><p>{_e(_how_chosen(js))}, with the "
+                   f"{_e(js.get('rung', ''))} model.</p>")
+        out.append(_table(["joint sigma", f"RMSE ({js.get('length_unit', '')})", ""], rows,
+                          ["", "", ""]))
+    ms = fit.get("model_selection")
+    if ms:
+        rows = [[_e(c["model"]), str(c.get("dh_estimated", "")),
+                 _num(c.get("train_rmse"), ".4g"),
+                 _num(c.get("score_rmse"), ".4g") if "failed" not in c else
+                 _e(f"failed: {c['failed']}"), "chosen" if c.get("chosen") else ""]
+                for c in ms.get("candidates", [])]
+        lu = ms.get("length_unit", "")
+        out.append(f"<h3>Model ladder</h3><p>{_e(_how_chosen(ms))}.</p>")
+        out.append(_table(["model", "DH estimated", f"train RMSE ({lu})",
+                           f"held-out RMSE ({lu})", ""], rows, ["name", "", "", "", ""]))
+    ds = fit.get("deflection_selection")
+    if ds:
+        lu = ds.get("length_unit", "")
+        rows = [[_e(", ".join(st["joints"]) or "none"), _num(st.get("score_rmse"), ".4g"),
+                 "added" if st.get("added") and st["joints"] else ""]
+                for st in ds.get("steps", [])]
+        out.append(f"<h3>Joint deflection</h3><p>Forward selection, "
+                   f"{_e(_how_chosen(ds).lower())}, with the {_e(ds.get('rung', ''))} model: "
+                   f"a joint is added when the error drops by more than "
+                   f"{100 * float(ds.get('min_gain', 0)):g} %.</p>")
+        out.append(_table(["deflecting joints", f"RMSE ({lu})", ""], rows, ["name", "", ""]))
+    rounds = fit.get("choice_rounds")
+    if rounds:
+        au = (js or ds or {}).get("angle_unit", data.units.angle)
+        rows = [[str(k), f"{_num(r['joint_sigma'], '.4g')} {_e(au)}", _e(r["model"]),
+                 _e(", ".join(r.get("deflection") or []) or "none"),
+                 _num(r.get("score_rmse"), ".4g"), "chosen" if r.get("chosen") else ""]
+                for k, r in enumerate(rounds, start=1)]
+        out.append("<h3>Rounds of choices</h3><p>The joint sigma and the model chosen again "
+                   "with the deflecting joints in the model; the tables above are the "
+                   "chosen round's.</p>")
+        out.append(_table(["round", "joint sigma", "model", "deflecting joints",
+                           "RMSE", ""], rows, ["", "", "name", "name", "", ""]))
+    out.append("</section>")
+    return "".join(out)
 
 
 def _fit_section(data, figures) -> str:
@@ -511,7 +596,8 @@ def _page(data, figures, version) -> str:
         meta.append(f"dataset <code>{_e(data.dataset_path)}</code>")
     meta += [f"methods {_e(methods)}", f"units {_e(data.units.length)}, {_e(data.units.angle)}"]
     nav = "".join(f'<a href="#{k}">{_e(v)}</a>' for k, v in SECTIONS
-                  if k != "truth" or data.truth is not None)
+                  if (k != "truth" or data.truth is not None) and
+                  (k != "choices" or any(data.fit.get(c) for c in CHOICE_KEYS)))
     notes = "".join(f"<p>{_e(n)}</p>" for n in data.notes)
     body = [
         f"<header><h1>Calibration report: {_e(data.arm_name)}</h1>",
@@ -520,6 +606,7 @@ def _page(data, figures, version) -> str:
         _cards(data),
         f'<div class="notes">{notes}</div>' if notes else "",
         _fit_section(data, figures),
+        _choices_section(data),
         _parameters_section(data, figures),
         _residuals_section(data, figures),
         _identifiability_section(data, figures),
