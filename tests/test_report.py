@@ -384,3 +384,19 @@ def test_the_model_choice_is_in_the_report(tmp_path, puma_mm):
     plain = tmp_path / "plain.html"
     assert main(["report", str(puma_mm[1]), "--out", str(plain), "--quiet"]) == 0
     assert 'id="choices"' not in plain.read_text(encoding="utf-8")
+
+
+def test_jmm_residuals_are_drawn_against_their_own_honest_spread(sarcos):
+    """JMM's trial wrenches are latent: after the fit its honest whitened residuals have
+    RMS sqrt(dof / rows), not 1, and the histogram's reference curve says so."""
+    D, R = sarcos
+    data = collect(R, D)
+    fit = data.fit
+    sd = F._honest_rms(fit, "jmm")
+    assert sd == pytest.approx(np.sqrt(fit["dof_per_method"]["jmm"] /
+                                       fit["rows_per_method"]["jmm"]))
+    assert sd < 0.9 and F._honest_rms(fit, "open-loop") == 1.0
+    fig = F.fig_residual_histograms(data)
+    labels = [t.get_text() for ax in fig.axes if ax.get_legend() for t in
+              ax.get_legend().get_texts()]
+    assert f"N(0, {sd:.2f}²): dof / rows" in labels and "N(0, 1)" in labels

@@ -99,14 +99,27 @@ def fig_residual_histograms(data):
             if col == "after" and v.size:
                 width = edges[1] - edges[0] if len(edges) > 1 else 1.0
                 zz = z[(z >= min(edges[0], -3)) & (z <= max(edges[-1], 3))]
-                ax.plot(zz, stats.norm.pdf(zz) * v.size * width, color="black", lw=1.2,
-                        label="N(0, 1)")
+                sd = _honest_rms(data.fit, method)
+                ax.plot(zz, stats.norm.pdf(zz, scale=sd) * v.size * width, color="black",
+                        lw=1.2, label="N(0, 1)" if sd == 1.0 else
+                        f"N(0, {sd:.2f}²): dof / rows")
                 ax.legend(loc="upper right", fontsize=8, frameon=False)
             ax.set_title(f"{method} {kind}, {col}: RMS {rms:.3g} (n = {v.size})", fontsize=9)
             ax.set_xlabel("whitened residual", fontsize=8)
             ax.set_ylabel("count", fontsize=8)
             ax.tick_params(labelsize=7)
     return fig
+
+
+def _honest_rms(fit: dict, method: str) -> float:
+    """The RMS whitened residual of honest noise after the fit: sqrt(dof / rows) of the
+    method (fit.yaml dof_per_method, rows_per_method; below 1 where each measurement has
+    latent variables of its own, JMM's trial wrenches), else 1."""
+    rows = (fit.get("rows_per_method") or {}).get(method)
+    dof = (fit.get("dof_per_method") or {}).get(method)
+    if not rows or dof is None or not 0 < dof < rows:
+        return 1.0
+    return float(np.sqrt(dof / rows))
 
 
 def fig_residuals_per_measurement(data):
@@ -130,7 +143,8 @@ def fig_residuals_per_measurement(data):
             ax.plot(x, b["norm"], ".", ms=3.5, color=BEFORE, label="before")
         ax.plot(x, a["norm"], ".", ms=3.5, color=AFTER, label="after")
         k = a["k"].to_numpy()
-        ax.plot(x, np.sqrt(k), "--", color="black", lw=0.8, label="√k (typical size)")
+        ax.plot(x, np.sqrt(k) * _honest_rms(data.fit, method), "--", color="black", lw=0.8,
+                label="typical size: √k (√(k dof / rows) with latents)")
         if before is not None:
             ax.set_yscale("log")
         starts = np.flatnonzero(np.r_[True, a["batch"].to_numpy()[1:] != a["batch"].to_numpy()[:-1]])
@@ -144,8 +158,23 @@ def fig_residuals_per_measurement(data):
         ax.set_ylabel("|whitened residual|", fontsize=8)
         ax.set_xlabel(f"{method}: measurement (in file order within each batch)", fontsize=8)
         ax.tick_params(labelsize=7)
+        if before is not None:
+            _log_ticks(ax)
     _legend_above(fig, axes[0])
     return fig
+
+
+def _log_ticks(ax) -> None:
+    """A log y axis labelled in one style: decades only when it spans more than two,
+    else 2 and 5 of each decade too, as plain numbers at the major labels' size."""
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
+    lo, hi = ax.get_ylim()
+    if lo > 0 and hi / lo > 100.0:
+        ax.yaxis.set_minor_formatter(NullFormatter())
+    else:                                        # 2 and 5 of each decade, labelled
+        ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+        ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+    ax.tick_params(axis="y", which="both", labelsize=7)
 
 
 def fig_position_errors(data):
@@ -161,6 +190,7 @@ def fig_position_errors(data):
     ax.plot(x, b, ".", ms=4, color=BEFORE, label=f"before (nominal arm), RMS {rb:.3g} {unit}")
     ax.plot(x, a, ".", ms=4, color=AFTER, label=f"after (calibrated), RMS {ra:.3g} {unit}")
     ax.set_yscale("log")
+    _log_ticks(ax)
     ax.set_xlabel("open-loop measurement (poses.csv row, grouped by tracker/marker)", fontsize=8)
     ax.set_ylabel(f"marker position error ({unit})", fontsize=8)
     ax.tick_params(labelsize=7)
@@ -307,18 +337,21 @@ def fig_singular_values(data):
 # name, title, caption, function; page order
 FIGURES = (
     ("chi_square", "Chi-square test",
-     "The χ² of the fit against its distribution if the stated sensor noise were right "
-     "(with a robust kernel, twice the robust cost, shown for scale only: no test).",
+     "The χ² of the fit against its distribution if the noise the fit used were right "
+     "(sensors.yaml's, or as rescaled for fused methods: fit.yaml noise_scale; with a "
+     "robust kernel, twice the robust cost, shown for scale only: no test).",
      fig_chi_square),
     ("parameter_changes", "Change of each estimated DH parameter",
-     "Estimate − nominal with ±2σ bars, in the result's length and angle units; a bar "
-     "that does not reach zero is a significant correction, unless the parameter trades "
-     "with another (Identifiability: strongly correlated estimates). A change 30 times the "
-     "typical one is an arrow at the edge with its value written.", fig_parameter_changes),
+     "Estimate − nominal with ±2σ bars, in mm and degrees; red: the bar does not reach "
+     "zero, a significant correction (unless the parameter trades with another: "
+     "Identifiability, strongly correlated estimates); blue: within 2σ of zero. A change "
+     "30 times the typical one is an arrow at the edge with its value written.",
+     fig_parameter_changes),
     ("residual_histograms", "Whitened residuals",
      "Histograms of whitened residuals (residual / its standard deviation) per method and "
      "measurement kind (CPA axis ties are tabulated instead). After calibration they "
-     "should follow N(0, 1).",
+     "should follow N(0, 1), or N(0, dof / rows) where each measurement has latent "
+     "variables of its own (JMM's trial wrenches take their share of the residual).",
      fig_residual_histograms),
     ("residuals_per_measurement", "Residuals per measurement",
      "Norm of each measurement's whitened residual; k is its number of components.",
@@ -334,7 +367,9 @@ FIGURES = (
      "Correlation matrix from covariance.csv; the line separates DH parameters from frame "
      "parameters.", fig_correlation),
     ("truth_errors", "Errors against truth",
-     "Estimate − truth of each estimated DH parameter with ±2σ bars; red: outside 2σ.",
+     "Estimate − truth of each estimated DH parameter with ±2σ bars, in mm and degrees; "
+     "red: the truth is outside 2σ (an error the reported σ does not cover), blue: "
+     "within.",
      fig_truth_errors),
 )
 

@@ -45,8 +45,9 @@ def monte_carlo_figure(summary: pd.DataFrame, title: str = ""):
     x = np.linspace(-lim, lim, 200)
     ax1.plot(x, stats.norm.pdf(x), color="black", lw=1.2, label="N(0, 1)")
     ax1.set_xlabel("error / reported std", fontsize=8)
+    ax1.set_ylabel("density", fontsize=8)
     ax1.set_title("normalized errors", fontsize=9)
-    ax1.legend(fontsize=7)
+    ax1.legend(fontsize=7, loc="upper left", frameon=False)
 
     per = parameter_coverage(summary).set_index("name").loc[list(z.columns)]
     n = per["trials"].to_numpy(float)
@@ -62,8 +63,11 @@ def monte_carlo_figure(summary: pd.DataFrame, title: str = ""):
     ax2.set_xticks(pos)
     ax2.set_xticklabels(z.columns, rotation=90, fontsize=6)
     ax2.set_ylabel("RMS of error / std", fontsize=8)
-    ax2.set_title("RMS of error / reported std, per parameter (1: right)", fontsize=9)
-    ax2.legend(fontsize=7, loc="upper left")
+    ax2.set_title("RMS of error / reported std, per parameter (1 if the std is right)",
+                  fontsize=9)
+    top = float(np.nanmax(np.r_[hi, ratio, 1.0]))
+    ax2.set_ylim(0.0, 1.3 * top)                      # room above the points for the legend
+    ax2.legend(fontsize=7, loc="upper center", ncol=3, frameon=False)
 
     ok = summary[summary["status"].astype(str) == "ok"]
     nees = pd.to_numeric(ok.get("nees"), errors="coerce").to_numpy(float)
@@ -78,6 +82,7 @@ def monte_carlo_figure(summary: pd.DataFrame, title: str = ""):
         ax3.plot(xs, stats.chi2.pdf(xs, d), color="black", lw=1.2, label=f"χ²({d})")
         ax3.legend(fontsize=7)
     ax3.set_xlabel("NEES of the identifiable DH parameters", fontsize=8)
+    ax3.set_ylabel("density", fontsize=8)
     ax3.set_title("NEES per trial", fontsize=9)
     for ax in (ax1, ax2, ax3):
         ax.tick_params(labelsize=7)
