@@ -341,8 +341,9 @@ def main(argv=None) -> int:
                     help="import --position-sigma (default 0.2mm: the Qualisys noise)")
     ap.add_argument("--joint-sigma", help="import --joint-sigma (default: the documented "
                                           "default, 0.001 deg)")
-    ap.add_argument("--plot", help="PNG of predicted against actual errors (auto-validation "
-                                   "result, or the last model)")
+    ap.add_argument("--plot", metavar="FILE.png",
+                    help="PNGs of predicted against actual errors, one per validation-chosen "
+                         "result (or the last model): FILE-<model>.png")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.work) if args.work else Path(tmp)
@@ -387,11 +388,10 @@ def main(argv=None) -> int:
                 table = r["stdout"].split("probcal calibrate:")[0].rstrip()
                 print(f"\n{r['model']}: {table}")
         picks = [r for r in runs if r["model"].startswith("auto-validation")] or runs[-1:]
-        for k, pick in enumerate(picks):
+        for pick in picks:
             plot = None
-            if args.plot:
-                plot = Path(args.plot) if k == 0 else Path(args.plot).with_name(
-                    f"{Path(args.plot).stem}-{pick['model']}.png")
+            if args.plot:                  # one figure per result, named after it
+                plot = Path(args.plot).with_name(f"{Path(args.plot).stem}-{pick['model']}.png")
             print()
             print(honesty(pick["path"], work, plot))
     return 0

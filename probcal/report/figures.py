@@ -100,9 +100,11 @@ def fig_residual_histograms(data):
                 width = edges[1] - edges[0] if len(edges) > 1 else 1.0
                 zz = z[(z >= min(edges[0], -3)) & (z <= max(edges[-1], 3))]
                 sd = _honest_rms(data.fit, method)
+                label = "N(0, 1)" if sd == 1.0 else f"N(0, {sd:.2f}²): dof / rows"
+                if data.fit.get("robust"):          # kernel-scaled: large ones shrunk
+                    label += f" ({data.fit['robust']}-scaled residuals)"
                 ax.plot(zz, stats.norm.pdf(zz, scale=sd) * v.size * width, color="black",
-                        lw=1.2, label="N(0, 1)" if sd == 1.0 else
-                        f"N(0, {sd:.2f}²): dof / rows")
+                        lw=1.2, label=label)
                 ax.legend(loc="upper right", fontsize=8, frameon=False)
             ax.set_title(f"{method} {kind}, {col}: RMS {rms:.3g} (n = {v.size})", fontsize=9)
             ax.set_xlabel("whitened residual", fontsize=8)
@@ -298,8 +300,9 @@ def fig_chi_square(data):
     ax.plot(x, dist.pdf(x), color="black", lw=1.2, label=f"χ² density, {dof} dof")
     a, b = dist.ppf(0.0005), dist.ppf(0.9995)
     m = (x >= a) & (x <= b)
-    ax.fill_between(x[m], dist.pdf(x[m]), color=AFTER, alpha=0.15,
-                    label="consistent: 0.001 < p < 0.999")
+    if not fit.get("robust"):                       # a robust cost passes no such band
+        ax.fill_between(x[m], dist.pdf(x[m]), color=AFTER, alpha=0.15,
+                        label="consistent: 0.001 < p < 0.999")
     p = fit.get("p_value")
     if p is None:                                   # fit.yaml may leave it out or null
         p = float(dist.sf(chi2))

@@ -452,6 +452,12 @@ def _residuals_section(data, figures) -> str:
     else:
         out.append("<p>After calibration only (residuals.csv); give the dataset "
                    "(<code>--dataset</code>) to see residuals before calibration.</p>")
+    if data.fit.get("robust"):
+        out.append(f"<p>With the {_e(data.fit['robust'])} kernel the residuals are the "
+                   "kernel-scaled ones the solver minimised (their square is twice the "
+                   "robust cost of the measurement): a large residual is shrunk, so outliers "
+                   "look smaller here than they are. Fit without <code>--robust</code> to "
+                   "see them at full size.</p>")
     if (data.residuals["method"] == "cpa").any():
         out.append("<p>CPA: the <i>circle</i> rows are each point's offset from its sweep's "
                    "fitted circle; a circle is fitted to every sweep already at the start, so "
