@@ -276,11 +276,13 @@ def fig_correlation(data):
     fs = float(np.clip(260.0 / max(n, 1), 4.0, 8.0))
     ax.set_xticks(np.arange(n), list(c.columns), rotation=90, fontsize=fs)
     ax.set_yticks(np.arange(n), list(c.index), fontsize=fs)
-    frame = [i for i, name in enumerate(c.index) if str(name).startswith(("tracker.", "marker.",
-                                                                           "ft_sensor."))]
-    if frame and frame[0] > 0:
-        ax.axhline(frame[0] - 0.5, color="black", lw=0.8)
-        ax.axvline(frame[0] - 0.5, color="black", lw=0.8)
+    names = [str(name) for name in c.index]
+    # lines between the blocks: DH | deflection terms | frame parameters
+    for prefixes in (("deflection.",), ("tracker.", "marker.", "ft_sensor.")):
+        first = next((i for i, name in enumerate(names) if name.startswith(prefixes)), None)
+        if first:                                    # neither absent nor the first row
+            ax.axhline(first - 0.5, color="black", lw=0.8)
+            ax.axvline(first - 0.5, color="black", lw=0.8)
     fig.colorbar(im, ax=ax, shrink=0.8, label="correlation")
     return fig
 
@@ -367,8 +369,8 @@ FIGURES = (
      "parameters and the nuisance variables: frames, circles, latent wrenches).",
      fig_singular_values),
     ("correlation", "Correlation of the estimates",
-     "Correlation matrix from covariance.csv; the line separates DH parameters from frame "
-     "parameters.", fig_correlation),
+     "Correlation matrix from covariance.csv; lines separate the DH parameters, the joint "
+     "deflection terms (when modelled) and the frame parameters.", fig_correlation),
     ("truth_errors", "Errors against truth",
      "Estimate − truth of each estimated DH parameter with ±2σ bars, in mm and degrees; "
      "red: the truth is outside 2σ (an error the reported σ does not cover), blue: "
