@@ -149,13 +149,7 @@ def fig_residuals_per_measurement(data):
                 label="typical size: √k (√(k dof / rows) with latents)")
         if before is not None:
             ax.set_yscale("log")
-        starts = np.flatnonzero(np.r_[True, a["batch"].to_numpy()[1:] != a["batch"].to_numpy()[:-1]])
-        if len(starts) > 1:
-            for s in starts[1:]:
-                ax.axvline(s - 0.5, color="#cccccc", lw=0.8)
-            for s, e in zip(starts, np.r_[starts[1:], len(a)]):
-                ax.text((s + e - 1) / 2, 1.01, str(a["batch"][s]), transform=ax.get_xaxis_transform(),
-                        ha="center", va="bottom", fontsize=7, color="#555555")
+        _batch_labels(ax, a["batch"].to_numpy())
         ax.set_xlim(-1, len(a))
         ax.set_ylabel("|whitened residual|", fontsize=8)
         ax.set_xlabel(f"{method}: measurement (in file order within each batch)", fontsize=8)
@@ -164,6 +158,20 @@ def fig_residuals_per_measurement(data):
             _log_ticks(ax)
     _legend_above(fig, axes[0])
     return fig
+
+
+def _batch_labels(ax, batches) -> None:
+    """Thin lines between consecutive runs of equal ``batches`` (x = their index) and each
+    run's name above the axes; nothing for a single run."""
+    batches = np.asarray(batches)
+    starts = np.flatnonzero(np.r_[True, batches[1:] != batches[:-1]])
+    if len(starts) < 2:
+        return
+    for s in starts[1:]:
+        ax.axvline(s - 0.5, color="#cccccc", lw=0.8)
+    for s, e in zip(starts, np.r_[starts[1:], len(batches)]):
+        ax.text((s + e - 1) / 2, 1.01, str(batches[s]), transform=ax.get_xaxis_transform(),
+                ha="center", va="bottom", fontsize=7, color="#555555")
 
 
 def _log_ticks(ax) -> None:
@@ -193,6 +201,7 @@ def fig_position_errors(data):
     ax.plot(x, a, ".", ms=4, color=AFTER, label=f"after (calibrated), RMS {ra:.3g} {unit}")
     ax.set_yscale("log")
     _log_ticks(ax)
+    _batch_labels(ax, pos["batch"].to_numpy())
     ax.set_xlabel("open-loop measurement (poses.csv row, grouped by tracker/marker)", fontsize=8)
     ax.set_ylabel(f"marker position error ({unit})", fontsize=8)
     ax.tick_params(labelsize=7)
