@@ -204,15 +204,25 @@ def _fit_fields(result) -> dict:
 
 
 def is_complete_result(path: str | Path) -> bool:
-    """True when ``path`` is a result folder holding every file write_result writes, and
-    they read back (probcal.results.load_result: a file damaged since is redone)."""
-    from probcal.results import load_result
+    """True when ``path`` is a result folder holding every file write_result writes, its
+    YAML files parse as mappings and its CSV files have a header: a file damaged since is
+    redone on resume (about 2 ms a folder; probcal.results.load_result, which checks
+    everything, takes 40)."""
+    import yaml
+
+    from probcal.dataset import read_header
+    fast = getattr(yaml, "CSafeLoader", yaml.SafeLoader)      # libyaml when there
     path = Path(path)
     if not (path.is_dir() and all((path / f).is_file() for f in RESULT_FILES)):
         return False
     try:
-        load_result(path)
-    except ProbcalError:
+        for f in sorted(path.iterdir()):
+            if f.suffix == ".yaml":
+                if not isinstance(yaml.load(f.read_bytes(), Loader=fast), dict):
+                    return False
+            elif f.suffix == ".csv":
+                read_header(f)
+    except (ProbcalError, OSError, yaml.YAMLError):
         return False
     return True
 
