@@ -22,3 +22,8 @@ class DatasetError(ProbcalError):
 
 class CalibrationError(ProbcalError):
     """Data that cannot be calibrated as asked (singular configuration, degenerate sweep, ...)."""
+
+
+class ArgumentError(ProbcalError, ValueError):
+    """A library argument outside what the function takes (also a ValueError, which
+    callers may catch)."""

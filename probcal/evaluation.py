@@ -31,7 +31,7 @@ from probcal.analysis import prediction
 from probcal.analysis.ranges import count_outside, outside_ranges, ranges_in_units
 from probcal.analysis.metrics import error_summary, heldout_errors
 from probcal.dataset import as_dataset
-from probcal.errors import CalibrationError, DatasetError, ProbcalError
+from probcal.errors import ArgumentError, CalibrationError, DatasetError, ProbcalError
 from probcal.model.arm import joints_differ
 from probcal.results import DEFLECTION, checked_joint_ranges, load_result
 from probcal.units import Units
@@ -171,8 +171,8 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
     'none'. ``without_deflection``: the folder's arm.yaml and frames.yaml alone, its
     deflection.yaml ignored (what a tool reading only FORMAT.md's files predicts)."""
     if uncertainty not in UNCERTAINTY:
-        raise ProbcalError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, got "
-                                 f"{uncertainty!r}")
+        raise ArgumentError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, got "
+                                  f"{uncertainty!r}")
     if not isinstance(result_path, (str, Path)):
         raise ProbcalError(None, f"evaluate reads a result folder: give its path, not a "
                                  f"{type(result_path).__name__}")

@@ -154,7 +154,7 @@ def _read_wide_csv(path: Path) -> tuple[pd.DataFrame, list[int]]:
 
 
 def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = None,
-              tracker: str = "poses", length_unit: str = "m", angle_unit: str = "rad",
+              tracker: str = "tracker", length_unit: str = "m", angle_unit: str = "rad",
               pose_column: str | None = None, marker_prefix: str = "p",
               skip_nan: bool = False) -> pd.DataFrame:
     """A wide CSV -> the SI ``poses`` table of FORMAT.md (one row per pose and marker).

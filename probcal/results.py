@@ -232,6 +232,9 @@ def load_result(path: str | Path, *, frames_required: bool = True,
             if key in out:
                 keep = [n for n in out[key].index if n not in drop]
                 out[key] = out[key].loc[keep, keep]
+        if out.get("fit", {}).get("combined"):          # a term estimated in combination
+            out["fit"] = {**out["fit"], "combined": [n for n in out["fit"]["combined"]
+                                                     if n not in drop]}
     frames_file = path / "frames.yaml"
     if frames_file.is_file():
         out["frames"] = Frames.from_dict(read_yaml(frames_file), arm.units, frames_file)

@@ -523,7 +523,7 @@ def test_a_deflection_yaml_that_parameters_csv_does_not_agree_with_is_refused(tm
     assert data["units"]["angle"] != "rad"      # the units edit changed something
 
 
-def test_a_deflection_term_that_took_a_held_dh_parameters_place_has_no_std():
+def test_a_deflection_term_that_took_a_held_dh_parameters_place_has_no_std(tmp_path):
     """The deflection terms are judged before the DH columns; on poses too few to tell
     them apart, the DH parameters they stand in for are held, so the terms' values depend
     on those held nominals: reported as estimated in combination, with no std."""
@@ -547,3 +547,12 @@ def test_a_deflection_term_that_took_a_held_dh_parameters_place_has_no_std():
     assert p.loc[terms, "std"].isna().all() and not set(terms) & set(r.covariance.index)
     assert set(terms) <= set(r.fit["combined"])
     assert all("in combination with" in r.fit["held"][n] for n in terms)
+
+    # its rigid part is scored with its uncertainty (the terms are not in that model)
+    from probcal.dataset import write as write_dataset
+    from probcal.evaluation import evaluate
+    from probcal.results import write_result
+    write_result(r, tmp_path / "R")
+    write_dataset(ds, tmp_path / "D")
+    alone = evaluate(tmp_path / "R", tmp_path / "D", without_deflection=True)
+    assert alone.coverage is not None, alone.notes

@@ -119,10 +119,10 @@ def test_pose_column_and_skip_nan(tmp_path):
     assert (p.attrs["rows_skipped"], p.attrs["readings_skipped"]) == (1, 1)
 
 
-def test_import_says_what_skip_nan_dropped_and_defaults_to_formats_tracker(tmp_path, capsys):
+def test_import_says_what_skip_nan_dropped_and_names_its_tracker(tmp_path, capsys):
     """The import line counts the dropped CSV rows (a joint missing) and marker readings (a
-    coordinate missing) apart; without --tracker the tracker is FORMAT.md's default
-    ``poses``, the one from-urdf --frames-out writes by default."""
+    coordinate missing) apart; without --tracker the tracker is 'tracker' (as in earlier
+    versions), or the one tracker of --frames (what from-urdf --frames-out wrote)."""
     csv = small_wide(tmp_path, j1=[0.1, 0.2, np.nan], j2=[10.0, 20.0, 30.0],
                      x2=[0.5, np.nan, 0.7])
     (tmp_path / "arm.yaml").write_text(yaml.safe_dump(small_arm().to_dict()))
@@ -132,7 +132,13 @@ def test_import_says_what_skip_nan_dropped_and_defaults_to_formats_tracker(tmp_p
     assert "2 poses x 2 markers" in out
     assert "dropped 1 CSV row (a joint reading missing) and 1 marker reading (a " \
            "coordinate missing)" in out
-    assert set(pd.read_csv(tmp_path / "D" / "poses.csv")["tracker"]) == {"poses"}
+    assert set(pd.read_csv(tmp_path / "D" / "poses.csv")["tracker"]) == {"tracker"}
+    (tmp_path / "frames.yaml").write_text("trackers:\n  mocap: {xyz: [0, 0, 0]}\n")
+    assert main(["import", "wide", str(csv), "--arm", str(tmp_path / "arm.yaml"), "--out",
+                 str(tmp_path / "F"), "--skip-nan", "--frames",
+                 str(tmp_path / "frames.yaml")]) == 0
+    assert "tracker 'mocap'" in capsys.readouterr().out
+    assert set(pd.read_csv(tmp_path / "F" / "poses.csv")["tracker"]) == {"mocap"}
 
 
 def test_nan_marker_error(tmp_path):

@@ -384,6 +384,17 @@ def test_the_model_choice_is_in_the_report(tmp_path, puma_mm):
     plain = tmp_path / "plain.html"
     assert main(["report", str(puma_mm[1]), "--out", str(plain), "--quiet"]) == 0
     assert 'id="choices"' not in plain.read_text(encoding="utf-8")
+    # the model alone chosen on validation (no fit.yaml validation entry): the card still
+    # gives the chosen candidate's held-out error, not "cross-validation"
+    R2 = tmp_path / "R2"
+    assert main(["calibrate", str(data), "--out", str(R2), "--quiet", "--model", "auto",
+                 "--validation", str(valid)]) == 0
+    sel = read_yaml(R2 / "fit.yaml")["model_selection"]
+    won = next(c for c in sel["candidates"] if c["chosen"])
+    assert main(["report", str(R2), "--out", str(out), "--quiet"]) == 0
+    page = out.read_text(encoding="utf-8")
+    assert f"RMSE on the validation dataset {won['score_rmse']:.4g}" in page
+    assert "cross-validation" not in page.split('id="choices"')[0]
 
 
 def test_jmm_residuals_are_drawn_against_their_own_honest_spread(sarcos):

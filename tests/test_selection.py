@@ -291,6 +291,10 @@ def test_repeat_differences_recover_a_session_shift():
                               q, y)
     with pytest.raises(ValueError, match=r"expected \(4, 3\)"):
         pr.repeat_differences(train_q, train_y, q, y[:3])
+    # ... but a session that revisits a posture exactly (commanded postures) is scored
+    again = pr.repeat_differences(np.vstack([train_q, train_q[:1]]),
+                                  np.vstack([train_y, train_y[:1]]), q, y)
+    assert again["rows"].tolist() == [0, 1, 2]
 
 
 def test_plot_coverage_writes_a_png(tmp_path):

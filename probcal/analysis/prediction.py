@@ -245,17 +245,19 @@ def repeat_differences(train_q, train_y, q, y, *, repeat_tol: float = 0.01) -> d
     mean: a shift of the whole session against the training one) and ``rms`` (the RMS
     norm of ``diff``): what a model that reproduced the training session exactly would
     score on these postures, the floor of any calibration fitted to it. One marker's
-    rows: a ValueError when the readings and positions differ in length or a session
-    repeats a posture row for row (several markers per posture)."""
+    rows: a ValueError when the readings and positions differ in length, or when every
+    posture comes as a block of k > 1 identical rows (a poses table, a row per marker)."""
     train_q, q = np.atleast_2d(np.asarray(train_q, float)), np.atleast_2d(np.asarray(q, float))
     train_y, y = np.asarray(train_y, float), np.asarray(y, float)
     for what, Q, Y in (("training", train_q, train_y), ("held-out", q, y)):
         if Y.shape != (len(Q), 3):
             raise ValueError(f"the {what} positions are {Y.shape}, expected ({len(Q)}, 3): "
                              f"one row per posture")
-        if len(np.unique(Q, axis=0)) < len(Q):
-            raise ValueError(f"the {what} readings repeat a posture exactly: pass one "
-                             f"marker's rows (a poses table has a row per marker)")
+        k = int(np.argmax(np.r_[np.any(Q[1:] != Q[0], axis=1), True])) + 1 if len(Q) else 0
+        if k > 1 and len(Q) % k == 0 and np.all(Q.reshape(-1, k, Q.shape[1])
+                                                == Q[::k][:, None]):
+            raise ValueError(f"the {what} readings come in blocks of {k} identical rows: "
+                             f"pass one marker's rows (a poses table has a row per marker)")
     near, dist = _nearest_posture(train_q, q)
     rows = np.flatnonzero(dist <= repeat_tol)
     diff = y[rows] - train_y[near[rows]]

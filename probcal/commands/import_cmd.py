@@ -26,8 +26,8 @@ def register(subparsers) -> None:
                     help="auto: every x<k>,y<k>,z<k> group is marker <prefix><k> (default)")
     p.add_argument("--marker-prefix", default=None, help="name prefix for --marker-groups "
                    "auto (default p: markers p1, p2, ...)")
-    p.add_argument("--tracker", default="poses",
-                   help="tracker name (default: poses, FORMAT.md's default, as from-urdf's)")
+    p.add_argument("--tracker", default=None,
+                   help="tracker name (default: the one tracker of --frames, else 'tracker')")
     p.add_argument("--joint-map", nargs="+", default=[], metavar="JOINT=COLUMN",
                    help="CSV column of an arm joint (default: the joint's own name)")
     p.add_argument("--length-unit", default="m", choices=["m", "mm"],
@@ -60,7 +60,7 @@ def run(args) -> int:
     if args.markers and args.marker_prefix is not None:
         raise ProbcalError(None, "--marker-prefix names the --marker-groups auto markers; "
                                  "--markers names its own")
-    if not args.tracker.strip():
+    if args.tracker is not None and not args.tracker.strip():
         raise ProbcalError(None, "--tracker must name the tracker, got an empty name")
     ds.check_replaceable(args.out, foreign=ds.NOT_A_DATASET, own=ds.DATASET_OWN)
 
@@ -88,6 +88,9 @@ def run(args) -> int:
     sensors = replace(sensors, poses=poses, joints=joints)
     frames = (ds.Frames.from_dict(ds.read_yaml(args.frames), arm.units, args.frames)
               if args.frames else None)
+    if args.tracker is None:          # the frames' one tracker (from-urdf --frames-out's)
+        args.tracker = next(iter(frames.trackers)) if frames is not None and \
+            len(frames.trackers) == 1 else "tracker"
     data = import_wide(
         args.csv, arm, args.out, sensors=sensors, frames=frames,
         markers=args.markers or "auto", joint_map=parse_joint_map(args.joint_map),

@@ -191,13 +191,10 @@ def _cards(data) -> str:
         cards.append(("open-loop position RMS", f"{b * mm:.3g} → {a * mm:.3g} mm",
                       "nominal arm → calibrated arm"))
     if any(fit.get(k) for k in CHOICE_KEYS):
-        label = (fit.get("model") or {}).get("label", "full")
-        defl = (fit.get("deflection_selection") or {}).get("chosen")
-        val = fit.get("validation")
-        cards.append(("model", _e(label + (" + deflection" if defl else "")),
-                      (f"validation RMSE {_num(val['position_rmse'], '.4g')} "
-                       f"{_e(val.get('length_unit', ''))}" if val else "chosen by "
-                       "cross-validation") + ' (<a href="#choices">choices</a>)'))
+        label, joints, score = _chosen(data)
+        cards.append(("model", _e(label + (" + deflection" if joints else "")),
+                      (_e(f"{score['what']} {score['rmse']:.4g} {score['unit']}") if score
+                       else "") + ' (<a href="#choices">choices</a>)'))
     p = data.parameters
     dh = p[p["group"] == "dh"]
     n = dh["status"].value_counts()
@@ -230,6 +227,33 @@ def _how_chosen(entry: dict) -> str:
     return "Scored on the validation dataset"
 
 
+def _chosen(data) -> tuple[str, list, dict | None]:
+    """(model label, deflecting joints, the chosen fit's held-out score or None) from
+    fit.yaml: its ``validation`` entry, else the chosen candidate of the selections."""
+    fit = data.fit
+    label = (fit.get("model") or {}).get("label", "full")
+    names = data.parameters.loc[data.parameters["group"] == "deflection", "name"]
+    joints = list(dict.fromkeys(str(n).split(".")[1] for n in names))
+    val = fit.get("validation")
+    if val:
+        return label, joints, {"what": "RMSE on the validation dataset", "dataset":
+                               val.get("dataset"), "rmse": float(val["position_rmse"]),
+                               "unit": val.get("length_unit", "")}
+    for key, rows in (("model_selection", "candidates"), ("joint_sigma_selection",
+                                                          "candidates")):
+        entry = fit.get(key) or {}
+        won = [c for c in entry.get(rows, []) if c.get("chosen") and
+               c.get("score_rmse") is not None]
+        if won:
+            cv = entry.get("criterion") == "cross-validation"
+            return label, joints, {
+                "what": f"{entry.get('folds')}-fold cross-validation RMSE" if cv else
+                "RMSE on the validation dataset", "dataset": None if cv else
+                entry.get("validation"), "rmse": float(won[0]["score_rmse"]),
+                "unit": entry.get("length_unit", "")}
+    return label, joints, None
+
+
 def _choices_section(data) -> str:
     """What calibrate chose and on what (fit.yaml model_selection, joint_sigma_selection,
     deflection_selection, choice_rounds, validation): the tables the CLI prints."""
@@ -237,16 +261,14 @@ def _choices_section(data) -> str:
     if not any(fit.get(k) for k in CHOICE_KEYS):
         return ""
     out = ['<section id="choices"><h2>Model choice</h2>']
-    label = (fit.get("model") or {}).get("label", "full")
-    defl = (fit.get("deflection_selection") or {}).get("chosen")
+    label, joints, score = _chosen(data)
     sentence = f"The fitted model is <b>{_e(label)}</b>"
-    if defl:
-        sentence += f" with the deflection of {_e(', '.join(defl))}"
-    val = fit.get("validation")
-    if val:
-        sentence += (f"; on the validation dataset <code>{_e(val['dataset'])}</code> its RMS "
-                     f"marker position error is <b>{_num(val['position_rmse'], '.4g')} "
-                     f"{_e(val.get('length_unit', ''))}</b> ({val.get('rows')} rows)")
+    if joints:
+        sentence += f" with the deflection of {_e(', '.join(joints))}"
+    if score:
+        where = (f" <code>{_e(score['dataset'])}</code>" if score.get("dataset") else "")
+        sentence += (f"; its {_e(score['what'])}{where} is <b>{score['rmse']:.4g} "
+                     f"{_e(score['unit'])}</b>")
     out.append(f"<p>{sentence}. Each choice below was scored on poses the fit did not see; "
                f"the smallest error wins.</p>")
     js = fit.get("joint_sigma_selection")
