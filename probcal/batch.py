@@ -792,10 +792,8 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     if missing:                      # a typo: refused before the folder or Dask is touched
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
         raise ProbcalError(missing[0], f"dataset folder does not exist{more}")
-    if isinstance(methods, str):
-        methods = [m.strip() for m in methods.split(",") if m.strip()]
-    methods = list(methods) if methods else None
-    from probcal.graph import METHODS
+    from probcal.graph import METHODS, method_names
+    methods = (method_names(methods) or None) if methods else None
     unknown = [m for m in methods or [] if m not in METHODS]
     if unknown:                      # before the folder records them as its settings
         raise ProbcalError(None, f"unknown method {', '.join(map(repr, unknown))} (use any "

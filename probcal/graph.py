@@ -37,6 +37,13 @@ from probcal.model.arm import Arm
 
 METHODS = ("open-loop", "cpa", "jmm")
 ROBUST_KERNELS = ("huber", "cauchy")
+
+
+def method_names(methods) -> list[str]:
+    """The names of a list of methods or of one comma-separated string, as given (the
+    caller checks them against :data:`METHODS`)."""
+    parts = methods.split(",") if isinstance(methods, str) else methods
+    return [m.strip() for m in parts if m.strip()]
 #: JMM: every trial in one factor with its latents (true wrench, or lam for n < 6)
 #: profiled out (probcal.factors.wrench._Profile), with or without a robust kernel. False
 #: builds the reference graph with the latents as variables, WRENCH_CHUNK trials a factor:

@@ -29,7 +29,7 @@ from probcal.errors import CalibrationError
 from probcal.factors.circle import SweepPoints
 from probcal.factors.pose_tracker import PoseBatch
 from probcal.factors.wrench import WrenchBatch
-from probcal.graph import METHODS, InitialValues, Measurements
+from probcal.graph import METHODS, InitialValues, Measurements, method_names
 from probcal.model import kinematics as kin
 from probcal.spatial import invert_transform, make_transform, quat_to_matrix
 
@@ -41,9 +41,8 @@ def select_methods(dataset: Dataset, methods=None) -> list[str]:
     if methods is None:
         return present
     file = dataset.path
-    if isinstance(methods, str):
-        methods = [m.strip() for m in methods.split(",") if m.strip()]
-    if not len(methods):
+    methods = method_names(methods)
+    if not methods:
         raise CalibrationError(file, f"no method asked for (use any of {', '.join(METHODS)}, "
                                      f"or None for every method present)")
     out = []

@@ -143,7 +143,8 @@ def _finish(report, args) -> int:
 
 def run_calibrate(args) -> int:
     from probcal.batch import batch_calibrate
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+    from probcal.graph import method_names
+    methods = method_names(args.methods) if args.methods else None
     choices = {"model": args.model, "prior": args.prior, "joint_sigma": args.joint_sigma,
                "deflection": args.deflection, "gravity": args.gravity, "folds": args.folds,
                "predictive_cv": args.predictive_cv}

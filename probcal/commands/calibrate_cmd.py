@@ -97,7 +97,8 @@ def run(args) -> int:
     dataset = load(args.dataset)
     methods = None
     if args.methods is not None:
-        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        from probcal.graph import method_names
+        methods = method_names(args.methods)
         if not methods:
             raise ProbcalError(None, "--methods names no method (use any of open-loop, cpa, "
                                      "jmm, comma-separated)")

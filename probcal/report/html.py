@@ -233,7 +233,8 @@ def _chosen(data) -> tuple[str, list, dict | None]:
     fit = data.fit
     label = (fit.get("model") or {}).get("label", "full")
     names = data.parameters.loc[data.parameters["group"] == "deflection", "name"]
-    joints = list(dict.fromkeys(str(n).split(".")[1] for n in names))
+    joints = list(dict.fromkeys(str(n)[len("deflection."):].rsplit(".", 1)[0]
+                                for n in names))          # deflection.<joint>.<term>
     val = fit.get("validation")
     if val:
         return label, joints, {"what": "RMSE on the validation dataset", "dataset":
