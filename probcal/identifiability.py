@@ -67,18 +67,18 @@ class Identifiability:
                       f"parameters only {rn:.1e} of its effect is left (tol {self.tol:.0e})")
                for name, rn, f in zip(param_names, self.residual_norms, self.free) if not f}
         for k, held in (self.aliases or {}).items():
-            out[param_names[k]] = (f"estimated only in combination with "
-                                   f"{', '.join(param_names[h] for h in held)} (held at nominal), "
-                                   f"whose effect it absorbs: no standard deviation of its own")
+            out[param_names[k]] = _combination(param_names, held)
         return out
-
 
     def model_reasons(self, param_names) -> dict[str, str]:
         """Why each of :attr:`model_aliases` (by name) has no standard deviation."""
-        return {name: (f"estimated only in combination with "
-                       f"{', '.join(param_names[h] for h in held)} (held at nominal), whose "
-                       f"effect it absorbs: no standard deviation of its own")
+        return {name: _combination(param_names, held)
                 for name, held in (self.model_aliases or {}).items()}
+
+
+def _combination(param_names, held) -> str:
+    return (f"estimated only in combination with {', '.join(param_names[h] for h in held)} "
+            f"(held at nominal), whose effect it absorbs: no standard deviation of its own")
 
 
 def _unit_columns(A: np.ndarray) -> np.ndarray:

@@ -132,9 +132,10 @@ def _angles_near(arm: Arm, nominal: Arm) -> Arm:
     """``arm`` with every angle parameter (theta_offset of a revolute joint, alpha, beta)
     within half a turn of its nominal: the same kinematics, as a reader expects it (a
     weakly determined direction can drift by whole turns in LM)."""
+    from probcal.analysis.consistency import wrap_angle
     p, p0 = arm.params, nominal.params
     angle = np.array([k == "angle" for k in arm.param_kinds])
-    p[angle] = p0[angle] + np.remainder(p[angle] - p0[angle] + np.pi, 2 * np.pi) - np.pi
+    p[angle] = p0[angle] + wrap_angle(p[angle] - p0[angle])
     return arm.with_params(p)
 
 
