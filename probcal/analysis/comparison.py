@@ -1,0 +1,445 @@
+"""Do two calibrations of one arm agree within their uncertainty?
+
+:func:`compare_results` reads two result folders of the same arm (two sessions, two
+methods, before and after a repair) and compares their geometry:
+
+- every DH parameter (and joint deflection term) side by side: the difference B - A,
+  its standard deviation ``sqrt(sigma_A^2 + sigma_B^2)`` and ``z`` (the two results are
+  treated as independent: fitted to different measurements);
+- one chi-square test over the parameters that both estimate,
+  ``d^T (Sigma_A + Sigma_B)^-1 d`` with the full covariances, so correlated parameters
+  are not counted twice; p small means the two geometries differ by more than their
+  uncertainty;
+- the last DH frame predicted by both at the same postures (a dataset's or a
+  configurations file's, else random ones in the joint ranges both were calibrated over),
+  after the rigid motion that best moves B's frame-n origins onto A's (a base
+  registration, which every calibration with a tracker re-estimates), and in frame 0 as
+  written: how far apart the two models are where the arm works.
+
+A parameter held (not determined by its fit's data, or by the model) or estimated only in
+combination with held ones has no standard deviation of its own in that result, so its
+difference has no ``z`` and it stays out of the test; the table says which it is.
+The tracker and marker frames are left out: they place the sensors of one session.
+
+A result with ``deflection.yaml`` is compared as the arm without load (moment ``m = 0``):
+its arm.yaml is the arm at its own poses' mean deflection, which another set of poses
+would move. Deflection terms are compared when both results model the same joint with the
+same gravity and smoothing and load points within 1 % (each is placed from its result's
+markers).
+
+Angles: differences are wrapped to (-pi, pi]. SI inside; tables in A's units on output.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from probcal.analysis.consistency import wrap_angle
+from probcal.errors import ArgumentError, CalibrationError, DatasetError
+from probcal.model import kinematics as kin
+from probcal.model.arm import Arm, joints_differ
+from probcal.units import Units
+
+UNCERTAINTY = ("scaled", "stated")
+DEFAULT_SAMPLES = 1000
+#: load points this close (relative to their distance from the last frame's origin) are
+#: the same load: the moment arms, and so the compliances, then differ by about as much
+LOAD_POINT_TOL = 0.01
+#: relative eigenvalue below which a direction of Sigma_A + Sigma_B counts as empty
+RANK_TOL = 1e-10
+
+
+@dataclass
+class _Side:
+    """One result folder, SI: the unloaded arm, values, covariance of the estimated ones."""
+
+    path: Path
+    arm: Arm                       # arm.yaml's geometry without load
+    values: pd.Series              # name -> SI value (DH, then deflection terms)
+    kinds: dict                    # name -> 'length' | 'angle' | 'compliance'
+    status: dict                   # name -> 'estimated' | 'held' | 'combined'
+    covariance: pd.DataFrame       # SI, over the estimated names
+    variance_factor: float         # sqrt(chi2 / dof), NaN when fit.yaml does not say
+    fit: dict
+    deflection: object = None
+    ranges: dict | None = None     # fit.yaml joint_ranges, SI
+
+
+def _exact_side(path: Path) -> _Side:
+    """An arm.yaml (a nominal model, a simulation's truth/arm.yaml): every parameter exact."""
+    from probcal.dataset import load_arm
+
+    arm = load_arm(path)
+    names = arm.param_names
+    return _Side(path=path, arm=arm, values=pd.Series(arm.params, index=names),
+                 kinds=dict(zip(names, arm.param_kinds)), status=dict.fromkeys(names, "exact"),
+                 covariance=pd.DataFrame(0.0, index=names, columns=names),
+                 variance_factor=float("nan"), fit={})
+
+
+def _read_side(path, uncertainty: str) -> _Side:
+    from probcal.analysis.ranges import ranges_in_units
+    from probcal.results import load_result
+
+    if Path(path).is_file():
+        if Path(path).suffix.lower() in (".yaml", ".yml"):
+            return _exact_side(Path(path))
+        raise DatasetError(path, "is a file: give a result folder or an arm.yaml")
+    r = load_result(path, frames_required=False)
+    arm, fit = r["arm"], r.get("fit") or {}
+    path = Path(path)
+    if "covariance" not in r:
+        raise CalibrationError(path / "covariance.csv", "missing: the comparison needs "
+                                                        "each result's covariance")
+    u = arm.units
+    kinds = dict(zip(arm.param_names, arm.param_kinds))
+    deflection = r.get("deflection")
+    if deflection is not None:
+        kinds.update(zip(deflection.names(arm), deflection.kinds() * len(deflection.joints)))
+    p = r["parameters"]
+    p = p[p["name"].isin(kinds)]                 # DH and deflection rows, not the frames
+    scale = np.array([u.scale(kinds[n]) for n in p["name"]])
+    values = pd.Series(p["estimate"].to_numpy(float) * scale, index=p["name"].to_list())
+    combined = set(fit.get("combined") or [])
+    status = {n: "combined" if n in combined else "estimated" if ok else "held"
+              for n, ok in zip(p["name"], p["identifiable"])}
+    names = [n for n in values.index if status[n] == "estimated"]
+    cov = r["covariance"]
+    missing = [n for n in names if n not in cov.index]
+    if missing:
+        raise CalibrationError(path / "covariance.csv", f"has no row for the estimated "
+                                                        f"{', '.join(missing)}")
+    s = np.array([u.scale(kinds[n]) for n in names])
+    cov = pd.DataFrame(cov.loc[names, names].to_numpy(float) * np.outer(s, s),
+                       index=names, columns=names)
+    chi2, dof = fit.get("chi2"), fit.get("dof")
+    s0 = float(np.sqrt(chi2 / dof)) if chi2 is not None and dof else float("nan")
+    if uncertainty == "scaled":
+        if not np.isfinite(s0):
+            raise CalibrationError(path / "fit.yaml", "gives no chi2 and dof to scale the "
+                                                      "covariance by: compare with "
+                                                      "--uncertainty stated")
+        cov = cov * s0 ** 2
+    ranges = fit.get("joint_ranges")
+    side = _Side(path=path, arm=arm, values=values, kinds=kinds, status=status,
+                 covariance=cov, variance_factor=s0, fit=fit, deflection=deflection,
+                 ranges=None if ranges is None else ranges_in_units(ranges, arm, u,
+                                                                    to_si=True))
+    if deflection is not None:
+        _unload(side)
+    return side
+
+
+def _unload(side: _Side) -> None:
+    """Move each deflecting joint's ``theta_offset`` from the poses' mean deflection to no
+    load: ``theta_0 = theta - c mbar - b tbar`` (docs/format.md, deflection.yaml), with the
+    covariance through the same linear map."""
+    d, arm = side.deflection, side.arm
+    names = list(side.covariance.index)
+    M = np.eye(len(names))
+    for k, j in enumerate(d.joints):
+        joint = arm.joints[j].name
+        theta = f"{joint}.theta_offset"
+        c, b = d.names(arm)[2 * k:2 * k + 2]
+        mbar, tbar = d.reference[2 * k:2 * k + 2]
+        side.values[theta] -= (side.values[c] * mbar + side.values[b] * tbar)
+        if theta in names:
+            for term, mean in ((c, mbar), (b, tbar)):
+                if term in names:
+                    M[names.index(theta), names.index(term)] -= mean
+    side.covariance = pd.DataFrame(M @ side.covariance.to_numpy() @ M.T, index=names,
+                                   columns=names)
+    side.arm = arm.with_params([side.values[n] for n in arm.param_names])
+
+
+def _same_deflection(a: _Side, b: _Side, joint: str) -> bool:
+    """Both model ``joint`` with the same gravity and smoothing, and load points (placed
+    from each result's own markers) within :data:`LOAD_POINT_TOL` of each other."""
+    da, db = a.deflection, b.deflection
+    if da is None or db is None:
+        return False
+    ja = [a.arm.joints[j].name for j in da.joints]
+    jb = [b.arm.joints[j].name for j in db.joints]
+    gap = np.linalg.norm(da.load_point - db.load_point)
+    return (joint in ja and joint in jb and np.allclose(da.gravity, db.gravity, atol=1e-9)
+            and gap <= LOAD_POINT_TOL * max(np.linalg.norm(da.load_point), 1e-3)
+            and np.isclose(da.smoothing, db.smoothing, rtol=1e-9))
+
+
+@dataclass
+class Comparison:
+    """Two results compared (SI). ``table``: a row per parameter (name, kind, a, a_std,
+    b, b_std, difference, difference_std, z, status); ``test``: the chi-square over the
+    parameters both estimate; ``positions``: the last DH frame at the postures."""
+
+    a: Path
+    b: Path
+    units: Units                   # A's, for output
+    uncertainty: str
+    table: pd.DataFrame
+    test: dict
+    positions: dict
+    variance_factors: tuple
+    notes: list = field(default_factory=list)
+
+    def table_in_units(self) -> pd.DataFrame:
+        """``table`` with values, standard deviations and differences in A's units."""
+        out = self.table.copy()
+        s = np.array([self.units.scale(k) for k in out["kind"]])
+        for c in ("a", "a_std", "b", "b_std", "difference", "difference_std"):
+            out[c] = out[c] / s
+        out.insert(2, "unit", [self.units.name(k) for k in out["kind"]])
+        return out.drop(columns="kind")
+
+    def text(self) -> str:
+        u, t, pos = self.units, self.test, self.positions
+        lines = [f"comparison of {self.b} (B) against {self.a} (A): "
+                 f"{self._uncertainty_label()}"]
+        tab = self.table_in_units()
+
+        def num(v, unit):
+            return "" if not np.isfinite(v) else f"{v:.5g} {unit}"
+
+        head = ("parameter", "A", "B", "B - A", "std", "z")
+        cells = [(r["name"], num(r["a"], r["unit"]), num(r["b"], r["unit"]),
+                  num(r["difference"], r["unit"]), num(r["difference_std"], r["unit"]),
+                  f"{r['z']:.2f}" if np.isfinite(r["z"]) else "",
+                  "" if r["status"] == "compared" else r["status"]) for _, r in tab.iterrows()]
+        w = [max([len(h)] + [len(c[k]) for c in cells]) for k, h in enumerate(head)]
+        lines.append("  " + " ".join([f"{head[0]:<{w[0]}}"] + [f"{h:>{n}}" for h, n in
+                                                               zip(head[1:], w[1:])]))
+        for c in cells:
+            lines.append(("  " + " ".join([f"{c[0]:<{w[0]}}"] + [f"{v:>{n}}" for v, n in
+                                                                zip(c[1:6], w[1:])])
+                          + (f"  {c[6]}" if c[6] else "")).rstrip())
+        if t["dof"]:
+            verdict = ("the two differ by more than their uncertainty" if t["p_value"] < 0.01
+                       else "the two agree within their uncertainty")
+            lines.append(f"chi-square over the {t['parameters']} parameters both estimate: "
+                         f"{t['chi2']:.4g} on {t['dof']} dof (p = {t['p_value']:.3g}): "
+                         f"{verdict}")
+            if t.get("largest"):
+                lines.append(f"  largest |z|: {t['largest']} ({t['largest_z']:+.2f})")
+        else:
+            lines.append("no parameter is estimated by both: no test")
+        if pos:
+            def length(v):
+                return f"{v / u.length_scale:.4g} {u.length}"
+
+            def angle(v):
+                return f"{v / u.angle_scale:.4g} {u.angle}"
+            lines.append(
+                f"last DH frame over {pos['postures']} postures ({pos['source']}), B moved "
+                f"onto A by the best rigid motion ({angle(pos['alignment_rotation'])}, "
+                f"{length(pos['alignment_translation'])}: a base registration): position "
+                f"difference RMS {length(pos['position_rms'])}, max "
+                f"{length(pos['position_max'])}; orientation max "
+                f"{angle(pos['orientation_max'])}")
+            lines.append(
+                f"  in frame 0 as written: position RMS {length(pos['frame0_position_rms'])}, "
+                f"max {length(pos['frame0_position_max'])}; orientation max "
+                f"{angle(pos['frame0_orientation_max'])}")
+        lines.extend(f"note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
+    def _uncertainty_label(self) -> str:
+        sa, sb = self.variance_factors
+        if self.uncertainty == "stated":
+            return "uncertainty as each fit stated it"
+        return (f"each covariance scaled by its fit's variance factor s0 = sqrt(chi2/dof) "
+                f"(A {sa:.3g}, B {sb:.3g})")
+
+
+def _rows(a: _Side, b: _Side) -> tuple[pd.DataFrame, list]:
+    notes = []
+    rows = []
+    for name in a.values.index:
+        if name not in b.values.index:
+            continue
+        kind = a.kinds[name]
+        sa, sb = a.status[name], b.status[name]
+        va, vb = float(a.values[name]), float(b.values[name])
+        d = vb - va
+        if kind == "angle":
+            d = float(wrap_angle(d))
+        d += 0.0                                         # no -0
+        known = ("estimated", "exact")
+        std_a = np.sqrt(a.covariance.at[name, name]) if sa in known else np.nan
+        std_b = np.sqrt(b.covariance.at[name, name]) if sb in known else np.nan
+        if name.startswith("deflection.") and not _same_deflection(
+                a, b, name.split(".", 1)[1].rsplit(".", 1)[0]):
+            status = "not comparable: the deflection models differ (gravity, load point " \
+                     "or smoothing)"
+        elif sa == sb == "exact":
+            status = "exact in both"
+        elif sa in known and sb in known:
+            status = "compared"
+        else:
+            what = {"held": "held", "combined": "estimated only in combination"}
+            if sa == sb:
+                status = f"{what[sa]} in both"
+            else:
+                status = "; ".join(f"{what[s]} in {side}" for side, s in (("A", sa), ("B", sb))
+                                   if s not in known)
+        compared = status == "compared"
+        sd = float(np.hypot(std_a, std_b)) if compared else np.nan
+        rows.append({"name": name, "kind": kind, "a": va, "a_std": std_a, "b": vb,
+                     "b_std": std_b, "difference": d, "difference_std": sd,
+                     "z": d / sd if compared and sd > 0 else np.nan, "status": status})
+    only = [n for n in b.values.index if n not in a.values.index]
+    only += [n for n in a.values.index if n not in b.values.index]
+    if only:
+        notes.append(f"in one result only (deflection terms): {', '.join(only)}")
+    held_apart = [r["name"] for r in rows if r["status"] != "compared"
+                  and abs(r["difference"]) > 1e-12]
+    if held_apart:
+        notes.append(f"not compared but different: {', '.join(held_apart)} (the "
+                     f"postures' difference includes them)")
+    return pd.DataFrame(rows), notes
+
+
+def _test(table: pd.DataFrame, a: _Side, b: _Side) -> dict:
+    names = table.loc[table["status"] == "compared", "name"].to_list()
+    if not names:
+        return {"parameters": 0, "dof": 0, "chi2": np.nan, "p_value": np.nan}
+    d = table.set_index("name").loc[names, "difference"].to_numpy(float)
+    S = a.covariance.loc[names, names].to_numpy() + b.covariance.loc[names, names].to_numpy()
+    # scale to unit diagonal, so lengths and angles weigh alike in the rank decision
+    s = np.sqrt(np.diag(S))
+    w, V = np.linalg.eigh(S / np.outer(s, s))
+    keep = w > RANK_TOL * w.max()
+    y = (V[:, keep].T @ (d / s)) / np.sqrt(w[keep])
+    chi2, dof = float(y @ y), int(keep.sum())
+    z = table.set_index("name").loc[names, "z"].abs()
+    return {"parameters": len(names), "dof": dof, "chi2": chi2,
+            "p_value": float(stats.chi2.sf(chi2, dof)),
+            "largest": str(z.idxmax()), "largest_z": float(
+                table.set_index("name").at[z.idxmax(), "z"])}
+
+
+def _postures(a: _Side, b: _Side, postures, samples: int, seed: int) -> tuple[np.ndarray, str]:
+    """(N, n) SI joint readings and where they come from."""
+    arm = a.arm
+    if postures is not None:
+        path = Path(postures)
+        if path.is_dir():
+            from probcal.dataset import load
+            ds = load(path)
+            if ds.poses is None:
+                raise DatasetError(path, "has no poses.csv to take the postures from")
+            differ = joints_differ(arm, ds.arm)
+            if differ:
+                raise DatasetError(path / "arm.yaml", f"not the compared arm: {differ}")
+            q = ds.poses.drop_duplicates("pose")[arm.joint_names].to_numpy(float)
+            return q, f"the poses of {path}"
+        from probcal.design import read_configurations
+        return read_configurations(path, arm), f"the configurations of {path}"
+    if samples < 1:
+        raise ArgumentError(None, f"samples must be at least 1, got {samples}")
+    lim = arm.limits()
+    source = "random in the joint limits"
+    ranges = [r for r in (a.ranges, b.ranges) if r]
+    if ranges and all(all(n in r for n in arm.joint_names) for r in ranges):
+        lo = np.max([[r[n][0] for n in arm.joint_names] for r in ranges], axis=0)
+        hi = np.min([[r[n][1] for n in arm.joint_names] for r in ranges], axis=0)
+        if np.all(lo <= hi):
+            lim = np.column_stack([lo, hi])
+            source = ("random in the joint ranges both were calibrated over" if len(ranges) == 2
+                      else "random in the joint ranges of " + ("A" if a.ranges else "B"))
+    rng = np.random.default_rng(seed)
+    return rng.uniform(lim[:, 0], lim[:, 1], size=(samples, arm.n)), f"{source}, seed {seed}"
+
+
+def _rigid_fit(p: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising ``sum |R p_i + t - target_i|^2`` (Kabsch: SVD, no reflection)."""
+    cp, ct = p.mean(axis=0), target.mean(axis=0)
+    U, _, Vt = np.linalg.svd((p - cp).T @ (target - ct))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, ct - R @ cp
+
+
+def _turn(R: np.ndarray) -> np.ndarray:
+    """Rotation angle of rotation matrices (..., 3, 3): atan2(sin, cos), exact near 0."""
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                  R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    return np.arctan2(0.5 * np.linalg.norm(v, axis=-1),
+                      0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0))
+
+
+def _angles(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """Rotation angle of ``Ra^T Rb`` per posture, (N, 3, 3) each."""
+    return _turn(np.einsum("nji,njk->nik", Ra, Rb))
+
+
+def _position_differences(a: _Side, b: _Side, q: np.ndarray) -> dict:
+    """The last DH frame of both at ``q``: in frame 0 as written, and after moving B's
+    frame-n origins onto A's by the one rigid motion that fits best (what re-registering
+    the base does; a base rotation that the data hardly determine, such as the torso
+    tilt's direction, moves frame 0 a lot and the arm's shape not at all)."""
+    Ta, Tb = kin.forward(a.arm, q), kin.forward(b.arm, q)
+    pa, pb = Ta[:, :3, 3], Tb[:, :3, 3]
+    raw = np.linalg.norm(pb - pa, axis=1)
+    if len(q) >= 3:
+        R, t = _rigid_fit(pb, pa)
+    else:                                           # too few points to fix a rotation
+        R, t = np.eye(3), np.zeros(3)
+    gap = np.linalg.norm(pb @ R.T + t - pa, axis=1)
+    turn = float(_turn(R))
+    return {"postures": int(len(q)), "position_rms": float(np.sqrt(np.mean(gap ** 2))),
+            "position_max": float(gap.max()),
+            "orientation_max": float(_angles(Ta[:, :3, :3], R @ Tb[:, :3, :3]).max()),
+            "frame0_position_rms": float(np.sqrt(np.mean(raw ** 2))),
+            "frame0_position_max": float(raw.max()),
+            "frame0_orientation_max": float(_angles(Ta[:, :3, :3], Tb[:, :3, :3]).max()),
+            "alignment_rotation": turn, "alignment_translation": float(np.linalg.norm(t)),
+            "worst_posture": int(np.argmax(gap))}
+
+
+def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
+                    samples: int = DEFAULT_SAMPLES, seed: int = 0) -> Comparison:
+    """Compare result folder ``b`` against ``a`` (module docstring). ``uncertainty``:
+    'scaled' (each covariance times its fit's ``chi2 / dof``) or 'stated'; ``postures``:
+    a dataset folder (its poses.csv) or a configurations CSV (``probcal design``'s) to
+    compare the last DH frame at, else ``samples`` random postures (``seed``)."""
+    if uncertainty not in UNCERTAINTY:
+        raise ArgumentError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, "
+                                  f"got {uncertainty!r}")
+    A, B = _read_side(a, uncertainty), _read_side(b, uncertainty)
+    differ = joints_differ(A.arm, B.arm)
+    if differ:
+        raise DatasetError(B.path / "arm.yaml", f"not the arm of {A.path}: {differ}")
+    for ja, jb in zip(A.arm.joints, B.arm.joints):
+        if ja.fields != jb.fields:
+            raise DatasetError(B.path / "arm.yaml", f"joint {jb.name!r} has parameters "
+                                                    f"{', '.join(jb.fields)}, in {A.path} "
+                                                    f"{', '.join(ja.fields)} (DH against "
+                                                    f"Hayati): not comparable")
+    table, notes = _rows(A, B)
+    for side, s in (("A", A), ("B", B)):
+        if s.deflection is not None:
+            notes.append(f"{side} has deflection.yaml: compared as the arm without load")
+        if s.fit.get("robust") and uncertainty == "scaled":
+            notes.append(f"{side} was fitted with the {s.fit['robust']} kernel: its chi2 is "
+                         f"the robust cost, so its s0 understates the residuals' scatter")
+    q, source = _postures(A, B, postures, samples, seed)
+    positions = _position_differences(A, B, q)
+    positions["source"] = source
+    test = _test(table, A, B)
+    if positions["position_rms"] < 0.1 * positions["frame0_position_rms"]:
+        u = A.arm.units
+        notes.append(
+            f"most of the difference in frame 0 is a rigid motion of the base "
+            f"({positions['alignment_rotation'] / u.angle_scale:.3g} {u.angle}), which a "
+            f"tracker registration absorbs: parameters that differ by many sigma may then "
+            f"describe one arm in two equivalent ways (for example a near-zero alpha of "
+            f"the other sign with the next theta_offset half a turn away, where the first "
+            f"two axes are nearly parallel); the positions after the alignment do not "
+            f"depend on that")
+    return Comparison(a=A.path, b=B.path, units=A.arm.units, uncertainty=uncertainty,
+                      table=table, test=test, positions=positions,
+                      variance_factors=(A.variance_factor, B.variance_factor), notes=notes)

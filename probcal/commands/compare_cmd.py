@@ -1,0 +1,57 @@
+"""probcal compare A B [--postures DATASET|CSV] [--samples N] [--seed S]
+[--uncertainty scaled|stated] [--out table.csv]"""
+from __future__ import annotations
+
+
+def register(sub):
+    p = sub.add_parser("compare", help="do two calibrations of one arm agree within their "
+                                       "uncertainty?",
+                       description="Compare the geometry of result folder B against result "
+                                   "folder A (two sessions, two methods, before and after a "
+                                   "repair): every DH parameter (and joint deflection term) "
+                                   "side by side with the difference, its standard deviation "
+                                   "and z; a chi-square test over the parameters both "
+                                   "estimate, with their full covariances; and how far apart "
+                                   "the two models put the last DH frame at the same "
+                                   "postures, after the rigid motion that aligns them best "
+                                   "(a base registration) and in frame 0 as written. "
+                                   "Tracker and marker frames are not compared. A or B may "
+                                   "be an arm.yaml (a nominal, a simulation's truth), taken "
+                                   "as exact.")
+    p.add_argument("a", metavar="A", help="result folder written by 'probcal calibrate', "
+                                          "or an arm.yaml")
+    p.add_argument("b", metavar="B", help="another result folder (or arm.yaml) of the same "
+                                          "arm")
+    p.add_argument("--uncertainty", choices=("scaled", "stated"), default="scaled",
+                   help="each covariance scaled by its fit's variance factor chi2/dof "
+                        "(default), or as stated")
+    p.add_argument("--postures", metavar="DATASET|CSV",
+                   help="compare the last DH frame at these postures: a dataset folder's "
+                        "poses.csv, or a configurations CSV ('probcal design'); default: "
+                        "random postures in the joint ranges both were calibrated over")
+    p.add_argument("--samples", type=int, default=1000,
+                   help="number of random postures (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random postures "
+                                                       "(default 0)")
+    p.add_argument("--out", help="CSV of the parameter table, in A's units (written "
+                                 "atomically)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from probcal.analysis.comparison import compare_results
+    from probcal.dataset import check_output_file, write_csv_atomic
+    from probcal.errors import ProbcalError
+
+    if args.out:
+        check_output_file(args.out)
+    if args.postures is not None and args.samples != 1000:
+        raise ProbcalError(None, "--samples sets the number of random postures: not with "
+                                 "--postures")
+    comparison = compare_results(args.a, args.b, uncertainty=args.uncertainty,
+                                 postures=args.postures, samples=args.samples, seed=args.seed)
+    print(comparison.text())
+    if args.out:
+        write_csv_atomic(args.out, comparison.table_in_units())
+        print(f"wrote {args.out}")
+    return 0
