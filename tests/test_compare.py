@@ -73,6 +73,36 @@ def test_two_calibrations_of_one_truth_agree_and_the_test_is_the_independent_one
     assert same.positions["position_max"] < 1e-12
 
 
+def test_the_expected_gap_is_the_covariances_own(results):
+    """The RMS gap 'the two uncertainties alone' would give, against a Monte Carlo: B's
+    estimated DH parameters drawn from its (scaled) covariance, compared with B itself."""
+    from probcal.analysis import comparison as cmp
+    b = cmp._read_side(results["B"], "scaled")
+    exact = cmp._Side(path=b.path, arm=b.arm, values=b.values, kinds=b.kinds,
+                      status=b.status, covariance=b.covariance * 0.0,
+                      variance_factor=1.0, fit={})
+    q = np.random.default_rng(4).uniform(-1.0, 1.0, size=(150, b.arm.n))
+    expected, expected0 = cmp._expected_rms(exact, b, q)
+    names = list(b.covariance.index)
+    idx = [b.arm.param_names.index(n) for n in names]
+    draws = np.random.default_rng(5).multivariate_normal(np.zeros(len(names)),
+                                                         b.covariance.to_numpy(), size=300)
+    sq = np.zeros(2)
+    for d in draws:
+        x = b.arm.params.copy()
+        x[idx] += d
+        aligned, raw, _ = cmp._gaps(b.arm, b.arm.with_params(x), q)
+        sq += [np.mean(np.sum(aligned ** 2, 1)), np.mean(np.sum(raw ** 2, 1))]
+    mc = np.sqrt(sq / len(draws))
+    assert mc[0] == pytest.approx(expected, rel=0.12)
+    assert mc[1] == pytest.approx(expected0, rel=0.12)
+    assert expected < expected0
+    # and two results of one truth are apart by about that much
+    c = compare_results(results["A"], results["B"])
+    pos = c.positions
+    assert 0.3 < pos["position_rms"] / pos["expected_position_rms"] < 3
+
+
 def test_a_moved_parameter_is_found_and_measured(results):
     c = compare_results(results["A"], results["C"])
     assert c.test["p_value"] < 1e-6 and c.test["largest"] == "j3.a"

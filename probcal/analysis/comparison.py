@@ -185,6 +185,7 @@ class Comparison:
     positions: dict
     variance_factors: tuple
     notes: list = field(default_factory=list)
+    exact: tuple = (False, False)  # A, B given as an arm.yaml (no covariance)
 
     def table_in_units(self) -> pd.DataFrame:
         """``table`` with values, standard deviations and differences in A's units."""
@@ -236,22 +237,26 @@ class Comparison:
                 f"last DH frame over {pos['postures']} postures ({pos['source']}), B moved "
                 f"onto A by the best rigid motion ({angle(pos['alignment_rotation'])}, "
                 f"{length(pos['alignment_translation'])}: a base registration): position "
-                f"difference RMS {length(pos['position_rms'])}, max "
+                f"difference RMS {length(pos['position_rms'])} (the two uncertainties alone: "
+                f"{length(pos['expected_position_rms'])}), max "
                 f"{length(pos['position_max'])}; orientation max "
                 f"{angle(pos['orientation_max'])}")
             lines.append(
-                f"  in frame 0 as written: position RMS {length(pos['frame0_position_rms'])}, "
+                f"  in frame 0 as written: position RMS {length(pos['frame0_position_rms'])} "
+                f"(the uncertainties alone: {length(pos['frame0_expected_position_rms'])}), "
                 f"max {length(pos['frame0_position_max'])}; orientation max "
                 f"{angle(pos['frame0_orientation_max'])}")
         lines.extend(f"note: {n}" for n in self.notes)
         return "\n".join(lines)
 
     def _uncertainty_label(self) -> str:
-        sa, sb = self.variance_factors
+        s0 = [("exact (an arm.yaml)" if exact else f"{v:.3g}")
+              for v, exact in zip(self.variance_factors, self.exact)]
         if self.uncertainty == "stated":
-            return "uncertainty as each fit stated it"
+            return "uncertainty as each fit stated it" + "".join(
+                f"; {side} exact (an arm.yaml)" for side, e in zip("AB", self.exact) if e)
         return (f"each covariance scaled by its fit's variance factor s0 = sqrt(chi2/dof) "
-                f"(A {sa:.3g}, B {sb:.3g})")
+                f"(A {s0[0]}, B {s0[1]})")
 
 
 def _rows(a: _Side, b: _Side) -> tuple[pd.DataFrame, list]:
@@ -376,28 +381,66 @@ def _angles(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     return _turn(np.einsum("nji,njk->nik", Ra, Rb))
 
 
-def _position_differences(a: _Side, b: _Side, q: np.ndarray) -> dict:
-    """The last DH frame of both at ``q``: in frame 0 as written, and after moving B's
-    frame-n origins onto A's by the one rigid motion that fits best (what re-registering
-    the base does; a base rotation that the data hardly determine, such as the torso
-    tilt's direction, moves frame 0 a lot and the arm's shape not at all)."""
-    Ta, Tb = kin.forward(a.arm, q), kin.forward(b.arm, q)
+def _gaps(arm_a: Arm, arm_b: Arm, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """B's frame-n origins minus A's at ``q`` (N, 3): after the best rigid motion of B's
+    onto A's, and in frame 0; with the frames and that motion (R, t)."""
+    Ta, Tb = kin.forward(arm_a, q), kin.forward(arm_b, q)
     pa, pb = Ta[:, :3, 3], Tb[:, :3, 3]
-    raw = np.linalg.norm(pb - pa, axis=1)
     if len(q) >= 3:
         R, t = _rigid_fit(pb, pa)
     else:                                           # too few points to fix a rotation
         R, t = np.eye(3), np.zeros(3)
-    gap = np.linalg.norm(pb @ R.T + t - pa, axis=1)
-    turn = float(_turn(R))
+    return pb @ R.T + t - pa, pb - pa, (Ta, Tb, R, t)
+
+
+def _expected_rms(a: _Side, b: _Side, q: np.ndarray, step: float = 1e-6) -> tuple:
+    """RMS of the aligned and of the frame-0 gap expected from the two covariances alone
+    (the same arm measured twice): ``sqrt(tr(J_A^T J_A Sigma_A + J_B^T J_B Sigma_B) / N)``,
+    the gaps' Jacobians by central differences of the DH parameters (SI)."""
+    total = np.zeros(2)
+    for side, other, first in ((a, b, True), (b, a, False)):
+        names = [n for n in side.covariance.index if n in side.arm.param_names]
+        if not names:
+            continue
+        base = side.arm.params
+        cols = []
+        for n in names:
+            k = side.arm.param_names.index(n)
+            g = []
+            for h in (step, -step):
+                x = base.copy()
+                x[k] += h
+                moved = side.arm.with_params(x)
+                pair = (moved, other.arm) if first else (other.arm, moved)
+                g.append(np.concatenate([v.ravel() for v in _gaps(*pair, q)[:2]]))
+            cols.append((g[0] - g[1]) / (2 * step))
+        J = np.array(cols).T                         # (2 * 3N, k): aligned rows, frame 0
+        C = side.covariance.loc[names, names].to_numpy()
+        m = 3 * len(q)
+        for i, rows in enumerate((slice(0, m), slice(m, 2 * m))):
+            Ji = J[rows]
+            total[i] += float(np.sum((Ji.T @ Ji) * C))
+    return tuple(np.sqrt(total / len(q)))
+
+
+def _position_differences(a: _Side, b: _Side, q: np.ndarray) -> dict:
+    """The last DH frame of both at ``q``: in frame 0 as written, and after moving B's
+    frame-n origins onto A's by the one rigid motion that fits best (what re-registering
+    the base does; a base rotation that the data hardly determine, such as the torso
+    tilt's direction, moves frame 0 a lot and the arm's shape not at all); with the RMS
+    that the two covariances alone would give."""
+    aligned, raw, (Ta, Tb, R, t) = _gaps(a.arm, b.arm, q)
+    gap, raw = np.linalg.norm(aligned, axis=1), np.linalg.norm(raw, axis=1)
+    expected, expected0 = _expected_rms(a, b, q)
     return {"postures": int(len(q)), "position_rms": float(np.sqrt(np.mean(gap ** 2))),
-            "position_max": float(gap.max()),
+            "position_max": float(gap.max()), "expected_position_rms": float(expected),
             "orientation_max": float(_angles(Ta[:, :3, :3], R @ Tb[:, :3, :3]).max()),
             "frame0_position_rms": float(np.sqrt(np.mean(raw ** 2))),
             "frame0_position_max": float(raw.max()),
+            "frame0_expected_position_rms": float(expected0),
             "frame0_orientation_max": float(_angles(Ta[:, :3, :3], Tb[:, :3, :3]).max()),
-            "alignment_rotation": turn, "alignment_translation": float(np.linalg.norm(t)),
-            "worst_posture": int(np.argmax(gap))}
+            "alignment_rotation": float(_turn(R)), "alignment_translation":
+                float(np.linalg.norm(t)), "worst_posture": int(np.argmax(gap))}
 
 
 def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
@@ -442,4 +485,5 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
             f"depend on that")
     return Comparison(a=A.path, b=B.path, units=A.arm.units, uncertainty=uncertainty,
                       table=table, test=test, positions=positions,
-                      variance_factors=(A.variance_factor, B.variance_factor), notes=notes)
+                      variance_factors=(A.variance_factor, B.variance_factor), notes=notes,
+                      exact=tuple(all(v == "exact" for v in x.status.values()) for x in (A, B)))
