@@ -12,8 +12,8 @@ import sys
 
 from probcal.errors import ProbcalError
 
-COMMANDS = ("arms", "simulate", "calibrate", "evaluate", "compare", "model", "import", "batch",
-            "design", "report")
+COMMANDS = ("arms", "simulate", "calibrate", "evaluate", "predict", "compare", "model", "import",
+            "batch", "design", "report")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -354,6 +354,16 @@ def check_output_file(path: str | Path, option: str = "--out") -> None:
                                  f"folder {folder}; write elsewhere")
 
 
+def check_not_input(path: str | Path, inputs, option: str = "--out") -> None:
+    """Raise DatasetError if the output ``path`` is one of a command's input files
+    (``inputs``: (name, path or None) pairs), which writing would destroy."""
+    target = Path(path).resolve()
+    for name, given in inputs:
+        if given is not None and Path(given).is_file() and Path(given).resolve() == target:
+            raise DatasetError(path, f"{option} is {name}, an input of this command: write "
+                                     f"elsewhere")
+
+
 def check_png_target(path: str | Path, option: str = "--plot", others: dict | None = None
                      ) -> None:
     """Raise DatasetError unless a PNG figure may be written at ``path``: a ``.png`` name,

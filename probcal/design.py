@@ -328,6 +328,45 @@ def read_configurations(path, arm: Arm) -> np.ndarray:
     return q * joint_scales(arm)
 
 
+def read_postures(path, arm: Arm, whose: str = "the result's arm"
+                  ) -> tuple[np.ndarray, str, np.ndarray]:
+    """Joint readings (K, n, SI) from a dataset folder (its poses.csv, one row per pose)
+    or a configurations CSV (:func:`read_configurations`), a few words on the source, and
+    an id per configuration (the dataset's pose ids; the CSV's row order from 0). A
+    dataset of another arm than ``arm`` (``whose``, for the message), or without poses,
+    or a reading beyond the joint limits, is a DatasetError naming the file."""
+    from probcal.dataset import load
+    from probcal.model.arm import joints_differ
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(path, "does not exist (give a dataset folder or a configurations "
+                                 "CSV)")
+    if path.is_dir():
+        ds = load(path)
+        if ds.poses is None:
+            raise DatasetError(path, "has no poses.csv to take the postures from")
+        differ = joints_differ(arm, ds.arm)
+        if differ:
+            raise DatasetError(path / "arm.yaml", f"not {whose}: {differ}")
+        first = ds.poses.drop_duplicates("pose")
+        return first[arm.joint_names].to_numpy(float), f"the poses of {path}", \
+            first["pose"].to_numpy()
+    q = read_configurations(path, arm)
+    lim = arm.limits()
+    bad = np.argwhere((q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9))
+    if len(bad):
+        k, j = bad[0]
+        joint = arm.joints[j]
+        s, unit = ((arm.units.length_scale, arm.units.length) if joint.is_prismatic else
+                   (arm.units.angle_scale, arm.units.angle))
+        raise DatasetError(path, f"row {k + 2}: {joint.name} = {q[k, j] / s:.6g} {unit} is "
+                                 f"outside its limits [{lim[j, 0] / s:.6g}, "
+                                 f"{lim[j, 1] / s:.6g}] {unit} (the file is read in the "
+                                 f"arm's units, {arm.units.length} and {arm.units.angle})")
+    return q, f"the configurations of {path}", np.arange(len(q))
+
+
 # --- measuring chosen configurations with a simulated truth ------------------------------
 def measure_configurations(dataset: Dataset, q, rng: np.random.Generator, *,
                            arm: Arm | None = None, tracker: str | None = None,

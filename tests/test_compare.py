@@ -245,8 +245,75 @@ def test_cli_prints_writes_the_table_and_refuses_bad_input(results, tmp_path, ca
     assert "not with --postures" in error(a, b, "--postures", str(results["root"] / "DA"),
                                           "--samples", "5")
     write(ds, tmp_path / "puma-data")
-    assert "not the compared arm" in error(a, b, "--postures", str(tmp_path / "puma-data"))
+    assert "not A's arm" in error(a, b, "--postures", str(tmp_path / "puma-data"))
     (results["root"] / "nocov").mkdir()
     for f in ("arm.yaml", "parameters.csv", "frames.yaml", "fit.yaml"):
         (results["root"] / "nocov" / f).write_bytes((results["A"] / f).read_bytes())
     assert "covariance.csv" in error(a, str(results["root"] / "nocov"))
+
+
+def test_one_configuration_ranges_and_too_few_postures(results, tmp_path):
+    """A JMM fit's joint ranges have zero width (one clamped configuration): random
+    postures come from the other result's ranges. Fewer than 3 postures fix no rigid
+    motion: the positions are compared in frame 0 only, and the text says so."""
+    from probcal.analysis import comparison as cmp
+    a, b = cmp._read_side(results["A"], "scaled"), cmp._read_side(results["B"], "scaled")
+    b.ranges = {n: [0.1, 0.1] for n in b.arm.joint_names}
+    q, source = cmp._postures(a, b, None, 200, 0)
+    assert "joint ranges of A" in source and np.ptp(q, axis=0).min() > 0.1
+    two = compare_results(results["A"], results["C"], samples=2)
+    assert not two.positions["aligned"] and two.positions["alignment_rotation"] == 0
+    assert "too few distinct postures" in two.text()
+    assert not any("rigid motion of the base" in n for n in two.notes)
+
+
+def test_notes_when_the_models_differ(results, tmp_path):
+    """Held in one and estimated in the other, or deflection in one only: the test then
+    compares models too, and a note says so."""
+    from probcal.selection import calibrate_model
+    r, _ = calibrate_model(load(results["root"] / "DB"), "offsets")
+    write_result(r, tmp_path / "B-offsets")
+    c = compare_results(results["A"], tmp_path / "B-offsets")
+    assert any("the two models differ" in n and "j3.a" in n for n in c.notes)
+    assert not any("the two models differ" in n for n in
+                   compare_results(results["A"], results["B"]).notes)
+
+
+def test_inputs_are_never_overwritten_and_plans_are_read_in_the_arms_units(results, tmp_path,
+                                                                            capsys):
+    import shutil
+    from probcal.design import write_configurations
+    arm_copy = tmp_path / "nominal.yaml"
+    shutil.copy(results["root"] / "DA" / "arm.yaml", arm_copy)
+    before = arm_copy.read_bytes()
+    plan = tmp_path / "plan.csv"
+    arm = load(results["root"] / "DA").arm
+    write_configurations(plan, arm, np.random.default_rng(0).uniform(-1, 1, (5, arm.n)))
+    for argv in ([str(results["A"]), str(arm_copy), "--out", str(arm_copy)],
+                 [str(results["A"]), str(results["B"]), "--postures", str(plan), "--out",
+                  str(plan)]):
+        assert main(["compare", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "an input of this command" in err and "\n" not in err
+    assert arm_copy.read_bytes() == before and plan.stat().st_size > 0
+    # the plan is in the arm's units (deg); its numbers read as degrees once more (a plan
+    # of an arm in rad given to one in deg, say) are beyond the limits: refused
+    assert yaml.safe_load(arm_copy.read_text())["units"]["angle"] == "deg"
+    assert main(["compare", str(results["A"]), str(results["B"]), "--postures",
+                 str(plan)]) == 0
+    capsys.readouterr()
+    raw = pd.read_csv(plan)
+    raw[arm.joint_names] = np.degrees(raw[arm.joint_names])
+    raw.to_csv(tmp_path / "plan-deg.csv", index=False)
+    assert main(["compare", str(results["A"]), str(results["B"]), "--postures",
+                 str(tmp_path / "plan-deg.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "outside its limits" in err and "read in the arm's units" in err
+
+
+def test_python_dash_m_probcal_is_the_command():
+    import subprocess
+    import sys
+    run = subprocess.run([sys.executable, "-m", "probcal", "compare", "--help"],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and "usage: probcal compare" in run.stdout

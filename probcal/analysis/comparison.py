@@ -202,11 +202,11 @@ class Comparison:
                  f"{self._uncertainty_label()}"]
         tab = self.table_in_units()
 
-        def num(v, unit):
-            return "" if not np.isfinite(v) else f"{v:.5g} {unit}"
+        def num(v, unit, digits=4):
+            return "" if not np.isfinite(v) else f"{v:.{digits}g} {unit}"
 
         head = ("parameter", "A", "B", "B - A", "std", "z")
-        cells = [(r["name"], num(r["a"], r["unit"]), num(r["b"], r["unit"]),
+        cells = [(r["name"], num(r["a"], r["unit"], 7), num(r["b"], r["unit"], 7),
                   num(r["difference"], r["unit"]), num(r["difference_std"], r["unit"]),
                   f"{r['z']:.2f}" if np.isfinite(r["z"]) else "",
                   "" if r["status"] == "compared" else r["status"]) for _, r in tab.iterrows()]
@@ -223,7 +223,7 @@ class Comparison:
             lines.append(f"chi-square over the {t['parameters']} parameters both estimate: "
                          f"{t['chi2']:.4g} on {t['dof']} dof (p = {t['p_value']:.3g}): "
                          f"{verdict}")
-            if t.get("largest"):
+            if t.get("largest") and t["chi2"] > 0:
                 lines.append(f"  largest |z|: {t['largest']} ({t['largest_z']:+.2f})")
         else:
             lines.append("no parameter is estimated by both: no test")
@@ -233,14 +233,19 @@ class Comparison:
 
             def angle(v):
                 return f"{v / u.angle_scale:.4g} {u.angle}"
-            lines.append(
-                f"last DH frame over {pos['postures']} postures ({pos['source']}), B moved "
-                f"onto A by the best rigid motion ({angle(pos['alignment_rotation'])}, "
-                f"{length(pos['alignment_translation'])}: a base registration): position "
-                f"difference RMS {length(pos['position_rms'])} (the two uncertainties alone: "
-                f"{length(pos['expected_position_rms'])}), max "
-                f"{length(pos['position_max'])}; orientation max "
-                f"{angle(pos['orientation_max'])}")
+            where = f"last DH frame over {pos['postures']} postures ({pos['source']})"
+            if pos["aligned"]:
+                lines.append(
+                    f"{where}, B moved onto A by the best rigid motion "
+                    f"({angle(pos['alignment_rotation'])}, "
+                    f"{length(pos['alignment_translation'])}: a base registration): position "
+                    f"difference RMS {length(pos['position_rms'])} (the two uncertainties "
+                    f"alone: {length(pos['expected_position_rms'])}), max "
+                    f"{length(pos['position_max'])}; orientation max "
+                    f"{angle(pos['orientation_max'])}")
+            else:
+                lines.append(f"{where}: too few distinct postures (fewer than 3, or all on a "
+                             f"line) to fit a rigid motion")
             lines.append(
                 f"  in frame 0 as written: position RMS {length(pos['frame0_position_rms'])} "
                 f"(the uncertainties alone: {length(pos['frame0_expected_position_rms'])}), "
@@ -255,8 +260,8 @@ class Comparison:
         if self.uncertainty == "stated":
             return "uncertainty as each fit stated it" + "".join(
                 f"; {side} exact (an arm.yaml)" for side, e in zip("AB", self.exact) if e)
-        return (f"each covariance scaled by its fit's variance factor s0 = sqrt(chi2/dof) "
-                f"(A {s0[0]}, B {s0[1]})")
+        return (f"each covariance scaled by its fit's chi2/dof (s0 = sqrt(chi2/dof): "
+                f"A {s0[0]}, B {s0[1]})")
 
 
 def _rows(a: _Side, b: _Side) -> tuple[pd.DataFrame, list]:
@@ -299,7 +304,7 @@ def _rows(a: _Side, b: _Side) -> tuple[pd.DataFrame, list]:
     only += [n for n in a.values.index if n not in b.values.index]
     if only:
         notes.append(f"in one result only (deflection terms): {', '.join(only)}")
-    held_apart = [r["name"] for r in rows if r["status"] != "compared"
+    held_apart = [r["name"] for r in rows if r["status"] not in ("compared", "exact in both")
                   and abs(r["difference"]) > 1e-12]
     if held_apart:
         notes.append(f"not compared but different: {', '.join(held_apart)} (the "
@@ -330,31 +335,23 @@ def _postures(a: _Side, b: _Side, postures, samples: int, seed: int) -> tuple[np
     """(N, n) SI joint readings and where they come from."""
     arm = a.arm
     if postures is not None:
-        path = Path(postures)
-        if path.is_dir():
-            from probcal.dataset import load
-            ds = load(path)
-            if ds.poses is None:
-                raise DatasetError(path, "has no poses.csv to take the postures from")
-            differ = joints_differ(arm, ds.arm)
-            if differ:
-                raise DatasetError(path / "arm.yaml", f"not the compared arm: {differ}")
-            q = ds.poses.drop_duplicates("pose")[arm.joint_names].to_numpy(float)
-            return q, f"the poses of {path}"
-        from probcal.design import read_configurations
-        return read_configurations(path, arm), f"the configurations of {path}"
+        from probcal.design import read_postures
+        return read_postures(postures, arm, "A's arm")[:2]
     if samples < 1:
         raise ArgumentError(None, f"samples must be at least 1, got {samples}")
     lim = arm.limits()
     source = "random in the joint limits"
-    ranges = [r for r in (a.ranges, b.ranges) if r]
-    if ranges and all(all(n in r for n in arm.joint_names) for r in ranges):
-        lo = np.max([[r[n][0] for n in arm.joint_names] for r in ranges], axis=0)
-        hi = np.min([[r[n][1] for n in arm.joint_names] for r in ranges], axis=0)
+    # a result fitted at one configuration (JMM: one clamped pose) has ranges of zero
+    # width: random postures there would all be that one posture
+    sides = [(name, r) for name, r in (("A", a.ranges), ("B", b.ranges)) if r and all(
+        n in r and r[n][1] > r[n][0] for n in arm.joint_names)]
+    if sides:
+        lo = np.max([[r[n][0] for n in arm.joint_names] for _, r in sides], axis=0)
+        hi = np.min([[r[n][1] for n in arm.joint_names] for _, r in sides], axis=0)
         if np.all(lo <= hi):
             lim = np.column_stack([lo, hi])
-            source = ("random in the joint ranges both were calibrated over" if len(ranges) == 2
-                      else "random in the joint ranges of " + ("A" if a.ranges else "B"))
+            source = ("random in the joint ranges both were calibrated over" if len(sides) == 2
+                      else f"random in the joint ranges of {sides[0][0]}")
     rng = np.random.default_rng(seed)
     return rng.uniform(lim[:, 0], lim[:, 1], size=(samples, arm.n)), f"{source}, seed {seed}"
 
@@ -386,11 +383,19 @@ def _gaps(arm_a: Arm, arm_b: Arm, q: np.ndarray) -> tuple[np.ndarray, np.ndarray
     onto A's, and in frame 0; with the frames and that motion (R, t)."""
     Ta, Tb = kin.forward(arm_a, q), kin.forward(arm_b, q)
     pa, pb = Ta[:, :3, 3], Tb[:, :3, 3]
-    if len(q) >= 3:
+    if _alignable(pb):
         R, t = _rigid_fit(pb, pa)
-    else:                                           # too few points to fix a rotation
+    else:                       # one posture, two, or all on a line: no rotation is fixed
         R, t = np.eye(3), np.zeros(3)
     return pb @ R.T + t - pa, pb - pa, (Ta, Tb, R, t)
+
+
+def _alignable(p: np.ndarray) -> bool:
+    """At least 3 points, not all on one line: a rigid motion onto them is determined."""
+    if len(p) < 3:
+        return False
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    return bool(sv[1] > 1e-9 * max(sv[0], 1e-12))
 
 
 def _expected_rms(a: _Side, b: _Side, q: np.ndarray, step: float = 1e-6) -> tuple:
@@ -440,7 +445,8 @@ def _position_differences(a: _Side, b: _Side, q: np.ndarray) -> dict:
             "frame0_expected_position_rms": float(expected0),
             "frame0_orientation_max": float(_angles(Ta[:, :3, :3], Tb[:, :3, :3]).max()),
             "alignment_rotation": float(_turn(R)), "alignment_translation":
-                float(np.linalg.norm(t)), "worst_posture": int(np.argmax(gap))}
+                float(np.linalg.norm(t)), "worst_posture": int(np.argmax(gap)),
+            "aligned": _alignable(Tb[:, :3, 3])}
 
 
 def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
@@ -453,16 +459,28 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
         raise ArgumentError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, "
                                   f"got {uncertainty!r}")
     A, B = _read_side(a, uncertainty), _read_side(b, uncertainty)
+    b_arm = B.path if B.path.is_file() else B.path / "arm.yaml"
     differ = joints_differ(A.arm, B.arm)
     if differ:
-        raise DatasetError(B.path / "arm.yaml", f"not the arm of {A.path}: {differ}")
+        raise DatasetError(b_arm, f"not the arm of {A.path}: {differ}")
     for ja, jb in zip(A.arm.joints, B.arm.joints):
         if ja.fields != jb.fields:
-            raise DatasetError(B.path / "arm.yaml", f"joint {jb.name!r} has parameters "
+            raise DatasetError(b_arm, f"joint {jb.name!r} has parameters "
                                                     f"{', '.join(jb.fields)}, in {A.path} "
                                                     f"{', '.join(ja.fields)} (DH against "
                                                     f"Hayati): not comparable")
     table, notes = _rows(A, B)
+    one_held = [n for n in table["name"] if {A.status[n], B.status[n]} == {"held", "estimated"}]
+    if one_held and (table["status"] == "compared").any():
+        notes.append(f"the two models differ: {', '.join(one_held)} held in one, estimated "
+                     f"in the other; the parameters both estimate then absorb the held "
+                     f"values, so the test compares the two models as well as the arm")
+    exact = [all(v == "exact" for v in x.status.values()) for x in (A, B)]
+    if (A.deflection is None) != (B.deflection is None) and not any(exact):
+        side = "A" if B.deflection is None else "B"
+        notes.append(f"only {side} models deflection: the other's theta_offset of each "
+                     f"deflecting joint includes its own poses' mean deflection, compared "
+                     f"here with {side}'s without load")
     for side, s in (("A", A), ("B", B)):
         if s.deflection is not None:
             notes.append(f"{side} has deflection.yaml: compared as the arm without load")
@@ -473,7 +491,8 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
     positions = _position_differences(A, B, q)
     positions["source"] = source
     test = _test(table, A, B)
-    if positions["position_rms"] < 0.1 * positions["frame0_position_rms"]:
+    if positions["aligned"] and positions["position_rms"] < \
+            0.1 * positions["frame0_position_rms"]:
         u = A.arm.units
         notes.append(
             f"most of the difference in frame 0 is a rigid motion of the base "
@@ -486,4 +505,4 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
     return Comparison(a=A.path, b=B.path, units=A.arm.units, uncertainty=uncertainty,
                       table=table, test=test, positions=positions,
                       variance_factors=(A.variance_factor, B.variance_factor), notes=notes,
-                      exact=tuple(all(v == "exact" for v in x.status.values()) for x in (A, B)))
+                      exact=tuple(exact))

@@ -358,3 +358,174 @@ def load_result_model(path, loaded: dict | None = None) -> ResultModel:
     return ResultModel(arm=arm, trackers=dict(frames.trackers), markers=dict(frames.markers),
                        marker_is_pose={m: m not in frames.point_markers for m in frames.markers},
                        covariance=cov, fit=r.get("fit") or {}, deflection=deflection)
+
+
+# --- predictions at planned configurations (no measurement) ------------------------------
+PREDICT_UNCERTAINTY = ("scaled", "cv", "stated")
+
+
+@dataclass
+class Forecast:
+    """Predicted marker positions at configurations (SI): ``table`` is
+    :func:`predict_configurations`' with ``outside_range`` (the joints beyond the
+    calibrated ranges, '' inside); ``uncertainty`` what scales the covariance
+    (``factor``: s0, or s0 k, or 1)."""
+
+    result: Path
+    table: pd.DataFrame
+    uncertainty: str
+    factor: float
+    notes: list
+
+    def table_in_units(self, units) -> pd.DataFrame:
+        out = self.table.copy()
+        s = units.length_scale
+        for c in ("x", "y", "z", "sx", "sy", "sz", "sigma", "sigma_max", "sigma_calibration"):
+            out[c] = out[c] / s
+        for i in range(3):
+            for j in range(3):
+                out[f"c{i}{j}"] = out[f"c{i}{j}"] / s ** 2
+        return out
+
+    def text(self, units) -> str:
+        lu, s = units.length, units.length_scale
+        label = {"stated": "as the fit stated it",
+                 "scaled": f"scaled by the fit's s0 = {self.factor:.3g}",
+                 "cv": f"scaled by s0 k = {self.factor:.3g} (for configurations not "
+                       f"calibrated at)"}[self.uncertainty]
+        t = self.table
+        n = int(len(t) / max(t.groupby(["tracker", "marker"]).ngroups, 1))
+        lines = [f"prediction of {self.result} at {n} configuration{'s' * (n != 1)}: marker "
+                 f"positions in the tracker's frame and their 1-sigma (sqrt(trace / 3)), "
+                 f"the covariance {label}"]
+        head = f"  {'tracker / marker':<24} {'n':>5} {'median sigma':>14} {'max sigma':>12} " \
+               f"{'max principal':>14} {'calibration part':>17}"
+        lines.append(head)
+
+        def rows(g, name):
+            return (f"  {name:<24} {len(g):>5} {f'{g.sigma.median() / s:.4g} {lu}':>14} "
+                    f"{f'{g.sigma.max() / s:.4g} {lu}':>12} "
+                    f"{f'{g.sigma_max.max() / s:.4g} {lu}':>14} "
+                    f"{f'{g.sigma_calibration.median() / s:.4g} {lu}':>17}")
+        for (tr, mk), g in t.groupby(["tracker", "marker"], sort=False):
+            lines.append(rows(g, f"{tr} / {mk}"))
+        if "outside_range" in t:
+            out = t["outside_range"] != ""
+            if out.any():
+                lines.append(f"  {out.sum()} of {len(t)} rows beyond the calibrated joint ranges "
+                             f"(extrapolation): median sigma {t.sigma[out].median() / s:.4g} "
+                             f"{lu} against {t.sigma[~out].median() / s:.4g} {lu} inside"
+                             if (~out).any() else
+                             "  every row beyond the calibrated joint ranges (extrapolation)")
+        lines.extend(f"note: {x}" for x in self.notes)
+        return "\n".join(lines)
+
+
+def predict_configurations(result, q, *, tracker: str | None = None, markers=None,
+                           variance_factor: float = 1.0, joint_sigma=0.0,
+                           ids=None) -> pd.DataFrame:
+    """Where the calibrated model puts ``markers`` (default all the result's) in
+    ``tracker``'s frame (default its only one) at readings ``q`` (N, n, SI), and how sure
+    it is: the covariance of the result's parameters through the prediction, plus the
+    joint-reading noise ``joint_sigma`` (a scalar or (n,), SI: the arm's actual angles
+    scatter about its readings) through the joint Jacobian, both times
+    ``variance_factor^2``; no tracker noise (this is where the marker is, not a reading
+    of it). Columns: pose (``ids``, default 0 .. N-1), tracker, marker, x, y, z, sx, sy,
+    sz, sigma (sqrt(trace / 3)), sigma_max (largest principal), sigma_calibration (the
+    parameters' part alone), c00..c22 (m^2)."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    ids = np.arange(len(q)) if ids is None else np.asarray(ids)
+    if len(ids) != len(q):
+        raise ValueError(f"{len(ids)} ids for {len(q)} configurations")
+    if tracker is None:
+        if len(result.trackers) != 1:
+            raise CalibrationError(None, f"the result has trackers "
+                                         f"{', '.join(result.trackers) or 'none'}: name one")
+        tracker = next(iter(result.trackers))
+    markers = list(result.markers) if markers is None else list(markers)
+    cov = _covariance(result).to_numpy(float) * float(variance_factor) ** 2
+    out = []
+    for marker in markers:
+        p, J = parameter_jacobian(result, q, tracker, marker)
+        C_cal = np.einsum("nip,pq,njq->nij", J, cov, J)
+        C = C_cal + float(variance_factor) ** 2 * (
+            noise_covariance(result, q, tracker, marker, 0.0, joint_sigma))
+        block = pd.DataFrame({"row": np.arange(len(q)), "pose": ids, "tracker": tracker,
+                              "marker": marker, "x": p[:, 0], "y": p[:, 1], "z": p[:, 2]})
+        d = np.sqrt(np.clip(np.einsum("nii->ni", C), 0.0, None))
+        block["sx"], block["sy"], block["sz"] = d[:, 0], d[:, 1], d[:, 2]
+        block["sigma"] = np.sqrt(np.clip(np.trace(C, axis1=1, axis2=2), 0.0, None) / 3.0)
+        block["sigma_max"] = np.sqrt(np.clip(np.linalg.eigvalsh(C)[:, -1], 0.0, None))
+        block["sigma_calibration"] = np.sqrt(np.clip(np.trace(C_cal, axis1=1, axis2=2),
+                                                     0.0, None) / 3.0)
+        for i in range(3):
+            for j in range(3):
+                block[f"c{i}{j}"] = C[:, i, j]
+        out.append(block)
+    table = pd.concat(out, ignore_index=True).sort_values("row", kind="stable")
+    return table.reset_index(drop=True)
+
+
+def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str | None = None,
+                   markers=None, ids=None, joint_sigma="fit") -> Forecast:
+    """:func:`predict_configurations` of a result folder (``probcal predict``), with the
+    covariance scaled as ``uncertainty`` says ('scaled': by the fit's s0; 'cv': s0 times
+    the cross-validated factor of ``calibrate --predictive-cv``; 'stated') and each row's
+    joints beyond the calibrated ranges (fit.yaml ``joint_ranges``) named.
+    ``joint_sigma``: the revolute joints' reading noise (rad), or 'fit': the one the fit
+    was made with (fit.yaml ``joint_sigma``, from ``calibrate --joint-sigma``), none when
+    fit.yaml does not record one (a note says so)."""
+    from probcal.analysis.ranges import outside_ranges, ranges_in_units
+    from probcal.errors import ArgumentError
+
+    if uncertainty not in PREDICT_UNCERTAINTY:
+        raise ArgumentError(None, f"uncertainty must be one of "
+                                  f"{', '.join(PREDICT_UNCERTAINTY)}, got {uncertainty!r}")
+    path = Path(result_path)
+    model = load_result_model(path)
+    notes, factor = [], 1.0
+    if uncertainty in ("scaled", "cv"):
+        factor = model.variance_factor
+        if not np.isfinite(factor):
+            raise CalibrationError(path / "fit.yaml", "gives no chi2 and dof to scale by: "
+                                                      "use --uncertainty stated")
+        if model.fit.get("robust"):
+            notes.append(f"the fit was robust ({model.fit['robust']}): s0 is a rough scale of "
+                         f"the kernel-shrunk residuals, not an estimate of the noise")
+    if uncertainty == "cv":
+        info = model.fit.get("predictive_variance") or {}
+        if "factor" not in info:
+            raise CalibrationError(path / "fit.yaml", "no predictive_variance: calibrate with "
+                                                      "--predictive-cv for --uncertainty cv")
+        factor *= float(info["factor"])
+    if model.deflection is not None:
+        notes.append("with the result's deflection.yaml: the joints deflect under the load "
+                     "at each configuration")
+    arm = model.arm
+    if isinstance(joint_sigma, str) and joint_sigma == "fit":
+        recorded = model.fit.get("joint_sigma")
+        sigma = 0.0 if recorded is None else float(recorded) * arm.units.angle_scale
+        if recorded is None:
+            notes.append("no joint-reading noise: fit.yaml records none (calibrated without "
+                         "--joint-sigma); give --joint-sigma to add it")
+    else:
+        sigma = float(joint_sigma)
+        if not (np.isfinite(sigma) and sigma >= 0):
+            raise ArgumentError(None, f"joint_sigma must be 'fit' or >= 0 rad, got "
+                                      f"{joint_sigma!r}")
+    table = predict_configurations(model, q, tracker=tracker, markers=markers,
+                                   variance_factor=factor, joint_sigma=np.where(
+                                       arm.revolute_mask, sigma, 0.0), ids=ids)
+    if sigma > 0:
+        notes.append(f"sigma includes the revolute joints' reading noise "
+                     f"{sigma / arm.units.angle_scale:.4g} {arm.units.angle} (the arm's "
+                     f"actual angles about its readings); sigma_calibration is the "
+                     f"calibration's part alone")
+    ranges = model.fit.get("joint_ranges")
+    if ranges:
+        si = ranges_in_units(ranges, arm, arm.units, to_si=True)
+        per_pose = np.array(outside_ranges(si, arm.joint_names, np.atleast_2d(q)), dtype=object)
+        table["outside_range"] = per_pose[table["row"].to_numpy()]
+    table = table.drop(columns="row")
+    return Forecast(result=path, table=table, uncertainty=uncertainty, factor=factor,
+                    notes=notes)

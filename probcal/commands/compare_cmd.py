@@ -40,11 +40,13 @@ def register(sub):
 
 def run(args) -> int:
     from probcal.analysis.comparison import compare_results
-    from probcal.dataset import check_output_file, write_csv_atomic
+    from probcal.dataset import check_not_input, check_output_file, write_csv_atomic
     from probcal.errors import ProbcalError
 
     if args.out:
         check_output_file(args.out)
+        check_not_input(args.out, (("A", args.a), ("B", args.b),
+                                   ("--postures", args.postures)))
     if args.postures is not None and args.samples != 1000:
         raise ProbcalError(None, "--samples sets the number of random postures: not with "
                                  "--postures")

@@ -1,0 +1,68 @@
+"""probcal predict RESULT CONFIGURATIONS [--tracker T] [--markers M ...]
+[--uncertainty scaled|cv|stated] [--out predicted.csv]"""
+from __future__ import annotations
+
+
+def register(sub):
+    p = sub.add_parser("predict", help="where a calibrated arm puts its markers at planned "
+                                       "configurations, and how sure it is",
+                       description="Predict the marker positions of the calibrated RESULT "
+                                   "at CONFIGURATIONS (no measurement needed) in the "
+                                   "tracker's frame, each with its 1-sigma uncertainty from "
+                                   "the calibration's covariance and the joint-reading "
+                                   "noise, and flag configurations "
+                                   "beyond the joint ranges the result was calibrated over "
+                                   "(extrapolation). Prints the median and largest sigma "
+                                   "per marker; --out writes every row.")
+    p.add_argument("result", help="result folder written by 'probcal calibrate'")
+    p.add_argument("configurations", metavar="CONFIGURATIONS",
+                   help="a configurations CSV (pose and one column per joint, in the "
+                        "result's units, as 'probcal design' writes) or a dataset folder "
+                        "(the joint readings of its poses.csv)")
+    p.add_argument("--tracker", help="tracker frame to predict in (default: the result's "
+                                     "only one)")
+    p.add_argument("--markers", nargs="+", metavar="MARKER",
+                   help="markers to predict (default: all of the result's)")
+    p.add_argument("--uncertainty", choices=("scaled", "cv", "stated"), default="scaled",
+                   help="the covariance scaled by the fit's variance factor sqrt(chi2/dof) "
+                        "(default); cv: also by the cross-validated factor of 'calibrate "
+                        "--predictive-cv', for configurations not calibrated at; or as "
+                        "stated")
+    p.add_argument("--joint-sigma", metavar="SIGMA|fit", default="fit",
+                   help="revolute joint-reading noise to add (the arm's actual angles "
+                        "scatter about its readings), e.g. 0.5mrad, 0 for none; default: "
+                        "the one the fit was made with (calibrate --joint-sigma), else none")
+    p.add_argument("--out", help="CSV of every configuration and marker: x, y, z, sx, sy, "
+                                 "sz, sigma, sigma_max, sigma_calibration, the covariance "
+                                 "c00..c22 and outside_range, in the result's units "
+                                 "(written atomically)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from probcal.analysis.prediction import predict_result
+    from probcal.choices import parse_joint_sigma
+    from probcal.errors import ProbcalError
+    from probcal.dataset import check_not_input, check_output_file, write_csv_atomic
+    from probcal.design import read_postures
+    from probcal.results import load_result
+
+    if args.out:
+        check_output_file(args.out)
+        check_not_input(args.out, (("CONFIGURATIONS", args.configurations),))
+    arm = load_result(args.result, frames_required=False)["arm"]
+    sigma = args.joint_sigma
+    if sigma != "fit":
+        sigma = 0.0 if sigma.strip() in ("0", "0.0") else parse_joint_sigma(sigma, arm.units)
+        if sigma == "auto":
+            raise ProbcalError(None, "--joint-sigma: give a value, 0 or fit (auto chooses "
+                                     "one when calibrating)")
+    q, _, ids = read_postures(args.configurations, arm)
+    forecast = predict_result(args.result, q, uncertainty=args.uncertainty,
+                              tracker=args.tracker, markers=args.markers, ids=ids,
+                              joint_sigma=sigma)
+    print(forecast.text(arm.units))
+    if args.out:
+        write_csv_atomic(args.out, forecast.table_in_units(arm.units))
+        print(f"wrote {args.out}")
+    return 0

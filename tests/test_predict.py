@@ -1,0 +1,155 @@
+"""probcal predict: where a calibrated arm puts its markers at planned configurations,
+and how sure it is."""
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from probcal.analysis import prediction
+from probcal.arms import builtin_arm
+from probcal.calibration import calibrate
+from probcal.cli import main
+from probcal.dataset import load, write
+from probcal.design import write_configurations
+from probcal.results import write_result
+from probcal.simulate import simulate
+
+SEEDS = range(6)
+
+
+def _truth_positions(dataset_dir, marker, q):
+    """Marker positions of the simulator's truth at readings q (SI), from its own files:
+    T = base2tracker(tracker) A_1 ... A_n marker2last(marker), standard DH, m and deg."""
+    arm = yaml.safe_load((dataset_dir / "truth" / "arm.yaml").read_text())
+    frames = yaml.safe_load((dataset_dir / "truth" / "frames.yaml").read_text())
+    assert arm["units"] == {"length": "m", "angle": "deg"}
+
+    def pose(f):              # {xyz, rpy}: R = Rz(yaw) Ry(pitch) Rx(roll) (URDF), deg
+        from scipy.spatial.transform import Rotation
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", f.get("rpy", [0, 0, 0]),
+                                        degrees=True).as_matrix()
+        T[:3, 3] = f["xyz"]
+        return T
+
+    (tracker,) = frames["trackers"].values()
+    Tt, Tm = pose(tracker), pose(frames["markers"][marker])
+    out = []
+    for qk in q:
+        T = Tt.copy()
+        for j, qj in zip(arm["joints"], qk):
+            th, al = qj + np.radians(j["theta_offset"]), np.radians(j["alpha"])
+            ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+            T = T @ np.array([[ct, -st * ca, st * sa, j["a"] * ct],
+                              [st, ct * ca, -ct * sa, j["a"] * st],
+                              [0, sa, ca, j["d"]], [0, 0, 0, 1]])
+        out.append((T @ Tm)[:3, 3])
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    """sarcos5 open loop, ideal sensors, one marker: a result per seed, with its truth."""
+    root = tmp_path_factory.mktemp("predict")
+    out = []
+    for seed in SEEDS:
+        ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", seed, poses=40)
+        write(ds, root / f"D{seed}")
+        write_result(calibrate(load(root / f"D{seed}")), root / f"R{seed}")
+        out.append((root / f"D{seed}", root / f"R{seed}"))
+    return out
+
+
+def test_the_predicted_uncertainty_covers_the_truth(fitted):
+    """At new configurations inside the calibrated ranges, the calibrated model's error
+    against the truth (no measurement in between) has Mahalanobis^2 of mean 3 under the
+    predicted covariance, over seeds."""
+    d2 = []
+    for data, result in fitted:
+        arm = load(data).arm
+        ranges = yaml.safe_load((result / "fit.yaml").read_text())["joint_ranges"]
+        lo, hi = (np.radians([ranges[j][k] for j in arm.joint_names]) for k in (0, 1))
+        q = np.random.default_rng(11).uniform(lo, hi, size=(50, arm.n))
+        f = prediction.predict_result(result, q, uncertainty="stated")
+        assert (f.table["outside_range"] == "").all()
+        e = f.table[["x", "y", "z"]].to_numpy() - _truth_positions(data, "m1", q)
+        C = f.table[[f"c{i}{j}" for i in range(3) for j in range(3)]].to_numpy()
+        C = C.reshape(-1, 3, 3)
+        d2.append(np.mean(np.einsum("ni,ni->n", e, np.linalg.solve(C, e[..., None])[..., 0])))
+        assert np.allclose(f.table["sigma"], f.table["sigma_calibration"])   # no joint noise
+    assert 1.5 < np.mean(d2) < 5.0, d2
+
+
+def test_the_joint_noise_part_is_the_numerical_joint_jacobian(fitted):
+    data, result = fitted[0]
+    model = prediction.load_result_model(result)
+    arm = model.arm
+    q = np.random.default_rng(2).uniform(-1, 1, size=(7, arm.n))
+    sigma = 1e-3
+    with_noise = prediction.predict_configurations(model, q, joint_sigma=sigma)
+    without = prediction.predict_configurations(model, q)
+    c = [f"c{i}{j}" for i in range(3) for j in range(3)]
+    got = (with_noise[c].to_numpy() - without[c].to_numpy()).reshape(-1, 3, 3)
+    Tt, Tm = model.trackers["tracker"], model.markers["m1"]
+    h = 1e-6
+    for k in range(len(q)):
+        J = np.zeros((3, arm.n))
+        for j in range(arm.n):
+            dq = np.zeros(arm.n)
+            dq[j] = h
+            J[:, j] = (prediction._predict(arm, Tt, Tm, q[k:k + 1] + dq)
+                       - prediction._predict(arm, Tt, Tm, q[k:k + 1] - dq))[0] / (2 * h)
+        np.testing.assert_allclose(got[k], sigma ** 2 * J @ J.T, rtol=1e-5, atol=1e-16)
+    assert (with_noise["sigma"] > without["sigma"]).all()
+    np.testing.assert_allclose(with_noise["sigma_calibration"], without["sigma"], rtol=1e-12)
+
+
+def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, capsys):
+    data, result = fitted[0]
+    arm = load(data).arm
+    q = np.zeros((4, arm.n))
+    q[2:, 1] = np.radians(89.0)                 # j2 far beyond the calibrated range
+    plan = tmp_path / "plan.csv"
+    write_configurations(plan, arm, q)
+    out = tmp_path / "predicted.csv"
+    assert main(["predict", str(result), str(plan), "--out", str(out), "--joint-sigma",
+                 "0.01deg"]) == 0
+    text = capsys.readouterr().out
+    assert "at 4 configurations" in text and "tracker / m1" in text
+    assert "2 of 4 rows beyond the calibrated joint ranges" in text
+    assert "reading noise 0.01 deg" in text
+    df = pd.read_csv(out, keep_default_na=False)
+    assert list(df["pose"]) == [0, 1, 2, 3]
+    assert {"x", "y", "z", "sx", "sy", "sz", "sigma", "sigma_max", "sigma_calibration",
+            "c00", "c22", "outside_range"} <= set(df.columns)
+    assert (df["outside_range"][:2] == "").all() and (df["outside_range"][2:] == "j2").all()
+    assert df["sigma_calibration"][2] > df["sigma_calibration"][0]    # extrapolation grows
+    lib = prediction.predict_result(result, q, joint_sigma=np.radians(0.01))
+    np.testing.assert_allclose(df["sigma"], lib.table["sigma"], rtol=1e-9)  # m: SI already
+    # a dataset's poses, with its pose ids
+    assert main(["predict", str(result), str(data)]) == 0
+    assert "no joint-reading noise" in capsys.readouterr().out
+
+
+def test_bad_input_is_one_line(fitted, tmp_path, capsys):
+    data, result = fitted[0]
+    plan = tmp_path / "plan.csv"
+    write_configurations(plan, load(data).arm, np.zeros((2, 5)))
+
+    def error(*argv):
+        assert main(["predict", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "Traceback" not in err
+        return err
+
+    assert "an input of this command" in error(str(result), str(plan), "--out", str(plan))
+    assert "overwrite" in error(str(result), str(plan), "--out", str(result / "fit.yaml"))
+    assert "no marker 'm9'" in error(str(result), str(plan), "--markers", "m9")
+    assert "no tracker 'laser'" in error(str(result), str(plan), "--tracker", "laser")
+    assert "--predictive-cv" in error(str(result), str(plan), "--uncertainty", "cv")
+    assert "--joint-sigma" in error(str(result), str(plan), "--joint-sigma", "auto")
+    assert "--joint-sigma" in error(str(result), str(plan), "--joint-sigma", "-1deg")
+    assert "does not exist" in error(str(result), str(tmp_path / "none.csv"))
+    other = tmp_path / "puma"
+    write(simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 0, poses=10), other)
+    assert "not the result's arm" in error(str(result), str(other))
