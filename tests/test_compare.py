@@ -226,6 +226,10 @@ def test_cli_prints_writes_the_table_and_refuses_bad_input(results, tmp_path, ca
     df = pd.read_csv(out)
     assert {"name", "unit", "a", "a_std", "b", "b_std", "difference", "difference_std", "z",
             "status"} <= set(df.columns)
+    png = tmp_path / "cmp.png"
+    assert main(["compare", a, b, "--plot", str(png), "--samples", "50"]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    capsys.readouterr()
     assert df.set_index("name").loc["j3.a", "unit"] == "m"
 
     def error(*argv):
@@ -242,6 +246,7 @@ def test_cli_prints_writes_the_table_and_refuses_bad_input(results, tmp_path, ca
     assert "give a result folder or an arm.yaml" in error(a, str(results["A"] /
                                                                  "parameters.csv"))
     assert "overwrite" in error(a, b, "--out", str(results["A"] / "parameters.csv"))
+    assert "ending in .png" in error(a, b, "--plot", str(tmp_path / "x.jpg"))
     assert "not with --postures" in error(a, b, "--postures", str(results["root"] / "DA"),
                                           "--samples", "5")
     write(ds, tmp_path / "puma-data")

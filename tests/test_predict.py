@@ -126,6 +126,10 @@ def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, c
     assert df["sigma_calibration"][2] > df["sigma_calibration"][0]    # extrapolation grows
     lib = prediction.predict_result(result, q, joint_sigma=np.radians(0.01))
     np.testing.assert_allclose(df["sigma"], lib.table["sigma"], rtol=1e-9)  # m: SI already
+    png = tmp_path / "predicted.png"
+    assert main(["predict", str(result), str(plan), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    capsys.readouterr()
     # a dataset's poses, with its pose ids
     assert main(["predict", str(result), str(data)]) == 0
     assert "no joint-reading noise" in capsys.readouterr().out

@@ -14,7 +14,11 @@ methods, before and after a repair) and compares their geometry:
   configurations file's, else random ones in the joint ranges both were calibrated over),
   after the rigid motion that best moves B's frame-n origins onto A's (a base
   registration, which every calibration with a tracker re-estimates), and in frame 0 as
-  written: how far apart the two models are where the arm works.
+  written: how far apart the two models are where the arm works, beside the RMS gap that
+  the two covariances alone would give (linearized).
+
+An arm.yaml in place of a result folder (a nominal model, a simulation's truth) is exact:
+every parameter known, no covariance.
 
 A parameter held (not determined by its fit's data, or by the model) or estimated only in
 combination with held ones has no standard deviation of its own in that result, so its
@@ -61,7 +65,7 @@ class _Side:
     arm: Arm                       # arm.yaml's geometry without load
     values: pd.Series              # name -> SI value (DH, then deflection terms)
     kinds: dict                    # name -> 'length' | 'angle' | 'compliance'
-    status: dict                   # name -> 'estimated' | 'held' | 'combined'
+    status: dict                   # name -> 'estimated' | 'held' | 'combined' | 'exact'
     covariance: pd.DataFrame       # SI, over the estimated names
     variance_factor: float         # sqrt(chi2 / dof), NaN when fit.yaml does not say
     fit: dict
@@ -186,6 +190,8 @@ class Comparison:
     variance_factors: tuple
     notes: list = field(default_factory=list)
     exact: tuple = (False, False)  # A, B given as an arm.yaml (no covariance)
+    _arms: tuple = ()              # the two arms compared (SI, without load), for plot
+    _q: np.ndarray | None = None   # the postures, for plot
 
     def table_in_units(self) -> pd.DataFrame:
         """``table`` with values, standard deviations and differences in A's units."""
@@ -253,6 +259,49 @@ class Comparison:
                 f"{angle(pos['frame0_orientation_max'])}")
         lines.extend(f"note: {n}" for n in self.notes)
         return "\n".join(lines)
+
+    def plot(self, path, title: str = "") -> Path:
+        """PNG: ``z`` of every compared parameter (the 2 and 3 sigma lines), and the
+        distribution of the last frame's aligned position gap over the postures beside
+        the RMS the two covariances alone would give."""
+        from matplotlib.figure import Figure      # no pyplot: the caller's backend stays
+
+        from probcal.plots import save_png_atomic
+        t = self.table[self.table["status"] == "compared"]
+        fig = Figure(figsize=(11, max(4.0, 0.22 * len(t) + 1.5)))
+        a1, a2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.1, 1]})
+        y = np.arange(len(t))
+        z = t["z"].to_numpy(float)
+        a1.barh(y, z, color=np.where(np.abs(z) > 3, "tab:red", "tab:blue"))
+        for k, ls in ((2, ":"), (3, "--")):
+            for sign in (-1, 1):
+                a1.axvline(sign * k, color="0.5", lw=0.8, ls=ls)
+        a1.set_yticks(y, t["name"], fontsize=7)
+        a1.invert_yaxis()
+        a1.set_xlabel("z = (B - A) / std (red: beyond 3)")
+        test = self.test
+        a1.set_title("parameters both estimate" + (
+            f": chi2 {test['chi2']:.3g} on {test['dof']} dof, p = {test['p_value']:.2g}"
+            if test["dof"] else ""), fontsize=9)
+        pos = self.positions
+        if pos:
+            gaps, raw, _ = _gaps(*self._arms, self._q)
+            g = 1e3 * np.linalg.norm(gaps if pos["aligned"] else raw, axis=1)
+            a2.hist(g, bins=30, color="tab:blue", alpha=0.8)
+            a2.axvline(1e3 * (pos["position_rms"] if pos["aligned"]
+                              else pos["frame0_position_rms"]), color="k", lw=1.2,
+                       label="RMS")
+            a2.axvline(1e3 * (pos["expected_position_rms"] if pos["aligned"]
+                              else pos["frame0_expected_position_rms"]), color="tab:orange",
+                       lw=1.2, ls="--", label="RMS the two uncertainties alone give")
+            a2.set_xlabel("last DH frame's position gap (mm), " + (
+                "aligned" if pos["aligned"] else "frame 0"))
+            a2.set_ylabel(f"postures (of {len(g)})")
+            a2.legend(fontsize=8)
+            a2.set_title(pos["source"], fontsize=8)
+        fig.suptitle(title or f"{self.b} (B) against {self.a} (A)", fontsize=10)
+        fig.tight_layout()
+        return save_png_atomic(fig, path)
 
     def _uncertainty_label(self) -> str:
         s0 = [("exact (an arm.yaml)" if exact else f"{v:.3g}")
@@ -494,15 +543,22 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
     if positions["aligned"] and positions["position_rms"] < \
             0.1 * positions["frame0_position_rms"]:
         u = A.arm.units
-        notes.append(
-            f"most of the difference in frame 0 is a rigid motion of the base "
-            f"({positions['alignment_rotation'] / u.angle_scale:.3g} {u.angle}), which a "
-            f"tracker registration absorbs: parameters that differ by many sigma may then "
-            f"describe one arm in two equivalent ways (for example a near-zero alpha of "
-            f"the other sign with the next theta_offset half a turn away, where the first "
-            f"two axes are nearly parallel); the positions after the alignment do not "
-            f"depend on that")
+        text = (f"most of the difference in frame 0 is a rigid motion of the base "
+                f"({positions['alignment_rotation'] / u.angle_scale:.3g} {u.angle}), which a "
+                f"tracker registration absorbs; the positions after the alignment do not "
+                f"depend on it")
+        flipped = table[(table["status"] == "compared") & (table["kind"] == "angle")
+                        & (table["difference"].abs() > np.pi / 2)]["name"].to_list()
+        if flipped:
+            text += (f". {', '.join(flipped)} "
+                     f"{'differs' if len(flipped) == 1 else 'differ'} by more than a quarter "
+                     f"turn: where the "
+                     f"first two axes are nearly parallel, a near-zero alpha of the other "
+                     f"sign with the next theta_offset half a turn away is the same arm "
+                     f"written another way, so the test's verdict on them says nothing "
+                     f"about the arm")
+        notes.append(text)
     return Comparison(a=A.path, b=B.path, units=A.arm.units, uncertainty=uncertainty,
                       table=table, test=test, positions=positions,
                       variance_factors=(A.variance_factor, B.variance_factor), notes=notes,
-                      exact=tuple(exact))
+                      exact=tuple(exact), _arms=(A.arm, B.arm), _q=q)

@@ -387,12 +387,46 @@ class Forecast:
                 out[f"c{i}{j}"] = out[f"c{i}{j}"] / s ** 2
         return out
 
+    def plot(self, path, title: str = "") -> Path:
+        """PNG: each configuration's predicted 1-sigma per marker (total and the
+        calibration's part), configurations beyond the calibrated ranges marked."""
+        from matplotlib.figure import Figure      # no pyplot: the caller's backend stays
+
+        from probcal.plots import save_png_atomic
+        t = self.table
+        fig = Figure(figsize=(10, 4.2))
+        ax = fig.subplots()
+        outside = (t["outside_range"] != "").to_numpy() if "outside_range" in t else \
+            np.zeros(len(t), dtype=bool)
+        for k, ((tr, mk), g) in enumerate(t.groupby(["tracker", "marker"], sort=False)):
+            x = np.arange(len(g))
+            color = f"C{k % 10}"
+            ax.plot(x, 1e3 * g["sigma"], "o-", ms=3, lw=0.8, color=color,
+                    label=f"{tr} / {mk}")
+            ax.plot(x, 1e3 * g["sigma_calibration"], ":", lw=0.8, color=color)
+            out = outside[g.index.to_numpy()]
+            if out.any():
+                ax.plot(x[out], 1e3 * g["sigma"].to_numpy()[out], "x", color="tab:red", ms=7,
+                        label="beyond the calibrated ranges" if k == 0 else None)
+        ax.set_xlabel("configuration (in the order given)")
+        ax.set_ylabel("predicted 1-sigma, sqrt(trace C / 3) (mm)")
+        ax.set_ylim(bottom=0)
+        ax.set_title("solid: with the joint-reading noise; dotted: the calibration's part",
+                     fontsize=9)
+        ax.legend(fontsize=8)
+        fig.suptitle(title or f"{self.result}: {self._label()}", fontsize=10)
+        fig.tight_layout()
+        return save_png_atomic(fig, path)
+
+    def _label(self) -> str:
+        return {"stated": "as the fit stated it",
+                "scaled": f"scaled by the fit's s0 = {self.factor:.3g}",
+                "cv": f"scaled by s0 k = {self.factor:.3g} (for configurations not "
+                      f"calibrated at)"}[self.uncertainty]
+
     def text(self, units) -> str:
         lu, s = units.length, units.length_scale
-        label = {"stated": "as the fit stated it",
-                 "scaled": f"scaled by the fit's s0 = {self.factor:.3g}",
-                 "cv": f"scaled by s0 k = {self.factor:.3g} (for configurations not "
-                       f"calibrated at)"}[self.uncertainty]
+        label = self._label()
         t = self.table
         n = int(len(t) / max(t.groupby(["tracker", "marker"]).ngroups, 1))
         lines = [f"prediction of {self.result} at {n} configuration{'s' * (n != 1)}: marker "

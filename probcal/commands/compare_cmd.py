@@ -2,6 +2,10 @@
 [--uncertainty scaled|stated] [--out table.csv]"""
 from __future__ import annotations
 
+HELP_PLOT = ("figure of each compared parameter's z and of the last frame's position gaps "
+             "over the postures beside what the uncertainties alone give (written "
+             "atomically)")
+
 
 def register(sub):
     p = sub.add_parser("compare", help="do two calibrations of one arm agree within their "
@@ -35,14 +39,20 @@ def register(sub):
                                                        "(default 0)")
     p.add_argument("--out", help="CSV of the parameter table, in A's units (written "
                                  "atomically)")
+    p.add_argument("--plot", metavar="PNG", help=HELP_PLOT)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from probcal.analysis.comparison import compare_results
-    from probcal.dataset import check_not_input, check_output_file, write_csv_atomic
+    from probcal.dataset import (check_not_input, check_output_file, check_png_target,
+                                 write_csv_atomic)
     from probcal.errors import ProbcalError
 
+    if args.plot:
+        check_png_target(args.plot, "--plot", {"--out": args.out})
+        check_not_input(args.plot, (("A", args.a), ("B", args.b),
+                                    ("--postures", args.postures)), "--plot")
     if args.out:
         check_output_file(args.out)
         check_not_input(args.out, (("A", args.a), ("B", args.b),
@@ -56,4 +66,7 @@ def run(args) -> int:
     if args.out:
         write_csv_atomic(args.out, comparison.table_in_units())
         print(f"wrote {args.out}")
+    if args.plot:
+        comparison.plot(args.plot)
+        print(f"wrote {args.plot}")
     return 0

@@ -2,6 +2,9 @@
 [--uncertainty scaled|cv|stated] [--out predicted.csv]"""
 from __future__ import annotations
 
+HELP_PLOT = ("figure of every configuration's predicted 1-sigma per marker, with and without "
+             "the joint noise, those beyond the calibrated ranges marked (written atomically)")
+
 
 def register(sub):
     p = sub.add_parser("predict", help="where a calibrated arm puts its markers at planned "
@@ -36,6 +39,7 @@ def register(sub):
                                  "sz, sigma, sigma_max, sigma_calibration, the covariance "
                                  "c00..c22 and outside_range, in the result's units "
                                  "(written atomically)")
+    p.add_argument("--plot", metavar="PNG", help=HELP_PLOT)
     p.set_defaults(func=run)
 
 
@@ -43,10 +47,14 @@ def run(args) -> int:
     from probcal.analysis.prediction import predict_result
     from probcal.choices import parse_joint_sigma
     from probcal.errors import ProbcalError
-    from probcal.dataset import check_not_input, check_output_file, write_csv_atomic
+    from probcal.dataset import (check_not_input, check_output_file, check_png_target,
+                                 write_csv_atomic)
     from probcal.design import read_postures
     from probcal.results import load_result
 
+    if args.plot:
+        check_png_target(args.plot, "--plot", {"--out": args.out})
+        check_not_input(args.plot, (("CONFIGURATIONS", args.configurations),), "--plot")
     if args.out:
         check_output_file(args.out)
         check_not_input(args.out, (("CONFIGURATIONS", args.configurations),))
@@ -65,4 +73,7 @@ def run(args) -> int:
     if args.out:
         write_csv_atomic(args.out, forecast.table_in_units(arm.units))
         print(f"wrote {args.out}")
+    if args.plot:
+        forecast.plot(args.plot)
+        print(f"wrote {args.plot}")
     return 0
