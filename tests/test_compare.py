@@ -322,3 +322,26 @@ def test_python_dash_m_probcal_is_the_command():
     run = subprocess.run([sys.executable, "-m", "probcal", "compare", "--help"],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0 and "usage: probcal compare" in run.stdout
+
+
+def test_every_pair_of_several_results(results, tmp_path, capsys):
+    from probcal.analysis.comparison import compare_many
+    paths = [results["A"], results["B"], results["C"]]
+    pairs = compare_many(paths, samples=100)
+    t = pairs.table.set_index(["a", "b"])
+    assert len(t) == 3
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        one = compare_results(paths[a], paths[b], samples=100)
+        row = t.loc[(str(paths[a]), str(paths[b]))]
+        assert row["chi2"] == pytest.approx(one.test["chi2"], rel=1e-12)
+        assert row["position_rms"] == pytest.approx(one.positions["position_rms"], rel=1e-12)
+    assert t.loc[(str(paths[0]), str(paths[1])), "p_value"] > 0.01
+    assert t.loc[(str(paths[0]), str(paths[2])), "p_value"] < 1e-6
+    out, png = tmp_path / "pairs.csv", tmp_path / "pairs.png"
+    assert main(["compare", *map(str, paths), "--samples", "100", "--out", str(out),
+                 "--plot", str(png)]) == 0
+    text = capsys.readouterr().out
+    assert "R1-R3" in text and "p-values" in text
+    df = pd.read_csv(out)
+    assert len(df) == 3 and (df["unit"] == "m").all()
+    assert png.read_bytes()[:4] == b"\x89PNG"

@@ -562,3 +562,118 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
                       table=table, test=test, positions=positions,
                       variance_factors=(A.variance_factor, B.variance_factor), notes=notes,
                       exact=tuple(exact), _arms=(A.arm, B.arm), _q=q)
+
+
+@dataclass
+class Pairs:
+    """Every pair of several results compared (:func:`compare_many`): ``table`` has a row
+    per pair (a, b, parameters, dof, chi2, p_value, largest, largest_z, position_rms,
+    expected_position_rms, aligned; lengths SI)."""
+
+    paths: list
+    table: pd.DataFrame
+    units: Units
+    uncertainty: str
+
+    def table_in_units(self) -> pd.DataFrame:
+        """``table`` with its lengths in the first result's unit (column ``unit``)."""
+        out = self.table.copy()
+        for c in ("position_rms", "expected_position_rms", "frame0_position_rms"):
+            out[c] = out[c] / self.units.length_scale
+        out["unit"] = self.units.length
+        return out
+
+    def text(self) -> str:
+        u = self.units
+        names = [str(p) for p in self.paths]
+        label = {str(p): f"R{k + 1}" for k, p in enumerate(self.paths)}
+        how = ("scaled by each fit's chi2/dof" if self.uncertainty == "scaled"
+               else "as stated")
+        lines = [f"comparison of {len(names)} results, every pair (the covariances {how}):"]
+        lines.extend(f"  {label[n]} {n}" for n in names)
+        lines.append(f"  {'pair':<9} {'chi2':>9} {'dof':>4} {'p':>9}  {'largest z':<32} "
+                     f"{'aligned RMS':>13} {'expected':>11}")
+        for _, r in self.table.iterrows():
+            pair = f"{label[r['a']]}-{label[r['b']]}"
+            z = f"{r['largest']} ({r['largest_z']:+.2f})" if isinstance(r["largest"], str) \
+                else ""
+            rms = (f"{r['position_rms'] / u.length_scale:.4g} {u.length}" if r["aligned"]
+                   else "n/a")
+            exp = (f"{r['expected_position_rms'] / u.length_scale:.4g} {u.length}"
+                   if r["aligned"] else "")
+            p = f"{r['p_value']:.3g}" if r["dof"] else ""
+            chi2 = f"{r['chi2']:.4g}" if r["dof"] else "no test"
+            lines.append(f"  {pair:<9} {chi2:>9} {int(r['dof']):>4} {p:>9}  {z:<32} "
+                         f"{rms:>13} {exp:>11}")
+        k = len(names)
+        lines.append("p-values (below 0.01: the two differ by more than their uncertainty):")
+        lines.append("        " + "".join(f"{label[n]:>9}" for n in names))
+        P = np.full((k, k), np.nan)
+        for _, r in self.table.iterrows():
+            i, j = names.index(r["a"]), names.index(r["b"])
+            P[i, j] = P[j, i] = r["p_value"]
+        for i, n in enumerate(names):
+            lines.append(f"  {label[n]:<6}" + "".join(
+                f"{'-':>9}" if i == j else f"{P[i, j]:>9.2g}" if np.isfinite(P[i, j])
+                else f"{'':>9}" for j in range(k)))
+        return "\n".join(lines)
+
+    def plot(self, path, title: str = "") -> Path:
+        """PNG: the matrix of the pairs' p-values (log10), each cell with its aligned RMS
+        gap."""
+        from matplotlib.figure import Figure      # no pyplot: the caller's backend stays
+
+        from probcal.plots import save_png_atomic
+        names = [str(p) for p in self.paths]
+        k = len(names)
+        L = np.full((k, k), np.nan)
+        G = np.full((k, k), np.nan)
+        for _, r in self.table.iterrows():
+            i, j = names.index(r["a"]), names.index(r["b"])
+            if r["dof"]:
+                L[i, j] = L[j, i] = np.log10(max(r["p_value"], 1e-300))
+            if r["aligned"]:
+                G[i, j] = G[j, i] = 1e3 * r["position_rms"]
+        fig = Figure(figsize=(1.2 * k + 3.5, 1.0 * k + 2.0))
+        ax = fig.subplots()
+        im = ax.imshow(np.clip(L, -10, 0), cmap="RdYlGn", vmin=-10, vmax=0)
+        for i in range(k):
+            for j in range(k):
+                if i != j and np.isfinite(L[i, j]):
+                    ax.text(j, i, f"p {10 ** L[i, j]:.1g}" + (
+                        f"\n{G[i, j]:.2g} mm" if np.isfinite(G[i, j]) else ""),
+                        ha="center", va="center", fontsize=7)
+        labels = [f"R{n + 1}" for n in range(k)]
+        ax.set_xticks(range(k), labels)
+        ax.set_yticks(range(k), labels)
+        fig.colorbar(im, ax=ax, label="log10 p of the chi-square test (clipped at -10)")
+        ax.set_title("every pair: p, and the last frame's aligned RMS gap", fontsize=9)
+        fig.suptitle(title or "; ".join(f"R{n + 1} {p}" for n, p in enumerate(names)),
+                     fontsize=7)
+        fig.tight_layout()
+        return save_png_atomic(fig, path)
+
+
+def compare_many(paths, *, uncertainty: str = "scaled", postures=None,
+                 samples: int = DEFAULT_SAMPLES, seed: int = 0) -> Pairs:
+    """:func:`compare_results` for every pair ``(paths[i], paths[j])``, ``i < j``: which
+    of several calibrations (sessions, methods) agree with which."""
+    paths = [Path(p) for p in paths]
+    if len(paths) < 2:
+        raise ArgumentError(None, f"compare needs at least two results, got {len(paths)}")
+    rows, units = [], None
+    for i in range(len(paths)):
+        for j in range(i + 1, len(paths)):
+            c = compare_results(paths[i], paths[j], uncertainty=uncertainty,
+                                postures=postures, samples=samples, seed=seed)
+            units = units or c.units
+            t, pos = c.test, c.positions
+            rows.append({"a": str(paths[i]), "b": str(paths[j]),
+                         "parameters": t["parameters"], "dof": t["dof"], "chi2": t["chi2"],
+                         "p_value": t["p_value"], "largest": t.get("largest"),
+                         "largest_z": t.get("largest_z", np.nan),
+                         "position_rms": pos["position_rms"],
+                         "expected_position_rms": pos["expected_position_rms"],
+                         "frame0_position_rms": pos["frame0_position_rms"],
+                         "aligned": pos["aligned"]})
+    return Pairs(paths=paths, table=pd.DataFrame(rows), units=units, uncertainty=uncertainty)

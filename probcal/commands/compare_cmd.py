@@ -1,5 +1,5 @@
-"""probcal compare A B [--postures DATASET|CSV] [--samples N] [--seed S]
-[--uncertainty scaled|stated] [--out table.csv]"""
+"""probcal compare A B [C ...] [--postures DATASET|CSV] [--samples N] [--seed S]
+[--uncertainty scaled|stated] [--out table.csv] [--plot PNG]"""
 from __future__ import annotations
 
 HELP_PLOT = ("figure of each compared parameter's z and of the last frame's position gaps "
@@ -26,6 +26,10 @@ def register(sub):
                                           "or an arm.yaml")
     p.add_argument("b", metavar="B", help="another result folder (or arm.yaml) of the same "
                                           "arm")
+    p.add_argument("more", metavar="C", nargs="*",
+                   help="more results: then every pair is compared, and a table of the "
+                        "pairs' tests and aligned gaps is printed with the matrix of "
+                        "p-values (--out: a row per pair; --plot: the matrix)")
     p.add_argument("--uncertainty", choices=("scaled", "stated"), default="scaled",
                    help="each covariance scaled by its fit's variance factor chi2/dof "
                         "(default), or as stated")
@@ -44,24 +48,35 @@ def register(sub):
 
 
 def run(args) -> int:
-    from probcal.analysis.comparison import compare_results
+    from probcal.analysis.comparison import compare_many, compare_results
     from probcal.dataset import (check_not_input, check_output_file, check_png_target,
                                  write_csv_atomic)
     from probcal.errors import ProbcalError
 
+    inputs = [("A", args.a), ("B", args.b), ("--postures", args.postures)] + [
+        (f"result {k + 3}", c) for k, c in enumerate(args.more)]
     if args.plot:
         check_png_target(args.plot, "--plot", {"--out": args.out})
-        check_not_input(args.plot, (("A", args.a), ("B", args.b),
-                                    ("--postures", args.postures)), "--plot")
+        check_not_input(args.plot, inputs, "--plot")
     if args.out:
         check_output_file(args.out)
-        check_not_input(args.out, (("A", args.a), ("B", args.b),
-                                   ("--postures", args.postures)))
+        check_not_input(args.out, inputs)
     if args.postures is not None and args.samples != 1000:
         raise ProbcalError(None, "--samples sets the number of random postures: not with "
                                  "--postures")
-    comparison = compare_results(args.a, args.b, uncertainty=args.uncertainty,
-                                 postures=args.postures, samples=args.samples, seed=args.seed)
+    kwargs = dict(uncertainty=args.uncertainty, postures=args.postures, samples=args.samples,
+                  seed=args.seed)
+    if args.more:
+        pairs = compare_many([args.a, args.b, *args.more], **kwargs)
+        print(pairs.text())
+        if args.out:
+            write_csv_atomic(args.out, pairs.table_in_units())
+            print(f"wrote {args.out}")
+        if args.plot:
+            pairs.plot(args.plot)
+            print(f"wrote {args.plot}")
+        return 0
+    comparison = compare_results(args.a, args.b, **kwargs)
     print(comparison.text())
     if args.out:
         write_csv_atomic(args.out, comparison.table_in_units())
