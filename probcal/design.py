@@ -364,7 +364,21 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
                                  f"outside its limits [{lim[j, 0] / s:.6g}, "
                                  f"{lim[j, 1] / s:.6g}] {unit} (the file is read in the "
                                  f"arm's units, {arm.units.length} and {arm.units.angle})")
-    return q, f"the configurations of {path}", np.arange(len(q))
+    header = pd.read_csv(path, nrows=0).columns.str.strip()
+    ids = pd.read_csv(path, skipinitialspace=True)["pose"].to_numpy() if "pose" in header \
+        else np.arange(len(q))
+    return q, f"the configurations of {path}", ids
+
+
+def unit_hint(q, arm: Arm, path) -> str | None:
+    """A note when a configurations file read in degrees looks like radians (every
+    revolute reading within +-pi degrees), else None."""
+    rev = np.asarray(q)[:, arm.revolute_mask]
+    if arm.units.angle != "deg" or rev.size == 0 or len(rev) < 2 or \
+            np.abs(rev).max() > np.radians(np.pi) or np.abs(rev).max() == 0:
+        return None
+    return (f"every revolute reading of {path} lies within +-3.14 deg, in which it is read "
+            f"(the arm's unit): if the file is in rad, convert it")
 
 
 # --- measuring chosen configurations with a simulated truth ------------------------------

@@ -116,10 +116,11 @@ def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, c
                  "0.01deg"]) == 0
     text = capsys.readouterr().out
     assert "at 4 configurations" in text and "tracker / m1" in text
-    assert "2 of 4 rows beyond the calibrated joint ranges" in text
-    assert "reading noise 0.01 deg" in text
+    assert "2 of 4 configurations beyond the calibrated joint ranges" in text
+    assert "reading noise 0.01 deg, as given" in text
     df = pd.read_csv(out, keep_default_na=False)
     assert list(df["pose"]) == [0, 1, 2, 3]
+    np.testing.assert_allclose(df["j2"], [0, 0, 89, 89], atol=1e-9)     # the arm's deg
     assert {"x", "y", "z", "sx", "sy", "sz", "sigma", "sigma_max", "sigma_calibration",
             "c00", "c22", "outside_range"} <= set(df.columns)
     assert (df["outside_range"][:2] == "").all() and (df["outside_range"][2:] == "j2").all()
@@ -130,9 +131,23 @@ def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, c
     assert main(["predict", str(result), str(plan), "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     capsys.readouterr()
-    # a dataset's poses, with its pose ids
+    # a dataset's poses: its sensors.yaml joint noise, as evaluate takes it
     assert main(["predict", str(result), str(data)]) == 0
+    assert "the dataset's sensors.yaml" in capsys.readouterr().out
+    assert main(["predict", str(result), str(plan)]) == 0
     assert "no joint-reading noise" in capsys.readouterr().out
+    assert main(["predict", str(result), str(plan), "--joint-sigma", "0mrad"]) == 0
+    assert "--joint-sigma 0" in capsys.readouterr().out
+    # a plan's own pose ids; one whose readings all look like radians gets a note
+    raw = pd.read_csv(plan)
+    raw["pose"] = [100, 101, 102, 103]
+    raw[arm.joint_names] = np.radians(raw[arm.joint_names]) * 0.01
+    raw.to_csv(tmp_path / "plan-rad.csv", index=False)
+    out2 = tmp_path / "p2.csv"
+    assert main(["predict", str(result), str(tmp_path / "plan-rad.csv"), "--out",
+                 str(out2)]) == 0
+    assert "if the file is in rad, convert it" in capsys.readouterr().out
+    assert list(pd.read_csv(out2)["pose"]) == [100, 101, 102, 103]
 
 
 def test_bad_input_is_one_line(fitted, tmp_path, capsys):
@@ -154,6 +169,12 @@ def test_bad_input_is_one_line(fitted, tmp_path, capsys):
     assert "--joint-sigma" in error(str(result), str(plan), "--joint-sigma", "auto")
     assert "--joint-sigma" in error(str(result), str(plan), "--joint-sigma", "-1deg")
     assert "does not exist" in error(str(result), str(tmp_path / "none.csv"))
+    assert "frames.yaml" in error(str(result), str(plan), "--markers", "m9")
+    import shutil
+    shutil.copytree(result, tmp_path / "nofit")
+    (tmp_path / "nofit" / "fit.yaml").unlink()
+    assert "fit.yaml: missing" in error(str(tmp_path / "nofit"), str(plan), "--uncertainty",
+                                        "stated")
     other = tmp_path / "puma"
     write(simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 0, poses=10), other)
     assert "not the result's arm" in error(str(result), str(other))

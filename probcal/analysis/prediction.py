@@ -314,6 +314,7 @@ class ResultModel:
     covariance: pd.DataFrame
     fit: dict
     deflection: object = None      # probcal.model.deflection.Deflection, when modelled
+    frames_file: Path | None = None   # where the trackers and markers come from (messages)
 
     @property
     def variance_factor(self) -> float:
@@ -357,7 +358,8 @@ def load_result_model(path, loaded: dict | None = None) -> ResultModel:
     cov = cov * np.outer(scale, scale)
     return ResultModel(arm=arm, trackers=dict(frames.trackers), markers=dict(frames.markers),
                        marker_is_pose={m: m not in frames.point_markers for m in frames.markers},
-                       covariance=cov, fit=r.get("fit") or {}, deflection=deflection)
+                       covariance=cov, fit=r.get("fit") or {}, deflection=deflection,
+                       frames_file=Path(path) / "frames.yaml")
 
 
 # --- predictions at planned configurations (no measurement) ------------------------------
@@ -377,9 +379,14 @@ class Forecast:
     factor: float
     notes: list
 
-    def table_in_units(self, units) -> pd.DataFrame:
+    def table_in_units(self, units, arm=None) -> pd.DataFrame:
+        """``table`` in ``units`` (lengths, m^2 -> unit^2; with ``arm``, the joints)."""
         out = self.table.copy()
         s = units.length_scale
+        if arm is not None:
+            from probcal.model.arm import joint_scales
+            for name, scale in zip(arm.joint_names, joint_scales(arm, units)):
+                out[name] = out[name] / scale
         for c in ("x", "y", "z", "sx", "sy", "sz", "sigma", "sigma_max", "sigma_calibration"):
             out[c] = out[c] / s
         for i in range(3):
@@ -446,11 +453,13 @@ class Forecast:
         if "outside_range" in t:
             out = t["outside_range"] != ""
             if out.any():
-                lines.append(f"  {out.sum()} of {len(t)} rows beyond the calibrated joint ranges "
+                k = int(t.loc[out, "pose"].nunique())
+                lines.append(f"  {k} of {n} configurations beyond the calibrated joint ranges "
                              f"(extrapolation): median sigma {t.sigma[out].median() / s:.4g} "
                              f"{lu} against {t.sigma[~out].median() / s:.4g} {lu} inside"
                              if (~out).any() else
-                             "  every row beyond the calibrated joint ranges (extrapolation)")
+                             "  every configuration beyond the calibrated joint ranges "
+                             "(extrapolation)")
         lines.extend(f"note: {x}" for x in self.notes)
         return "\n".join(lines)
 
@@ -464,19 +473,28 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
     joint-reading noise ``joint_sigma`` (a scalar or (n,), SI: the arm's actual angles
     scatter about its readings) through the joint Jacobian, both times
     ``variance_factor^2``; no tracker noise (this is where the marker is, not a reading
-    of it). Columns: pose (``ids``, default 0 .. N-1), tracker, marker, x, y, z, sx, sy,
-    sz, sigma (sqrt(trace / 3)), sigma_max (largest principal), sigma_calibration (the
-    parameters' part alone), c00..c22 (m^2)."""
+    of it). Columns: pose (``ids``, default 0 .. N-1), tracker, marker, x, y, z, the
+    joint readings, sx, sy, sz, sigma (sqrt(trace / 3), the RMS per axis), sigma_max
+    (largest principal), sigma_calibration (the parameters' part alone), c00..c22 (m^2).
+    ``joint_sigma`` is the readings' own noise, so prismatic joints take theirs (m)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     ids = np.arange(len(q)) if ids is None else np.asarray(ids)
     if len(ids) != len(q):
         raise ValueError(f"{len(ids)} ids for {len(q)} configurations")
+    where = getattr(result, "frames_file", None)
     if tracker is None:
         if len(result.trackers) != 1:
-            raise CalibrationError(None, f"the result has trackers "
-                                         f"{', '.join(result.trackers) or 'none'}: name one")
+            raise CalibrationError(where, f"the result has trackers "
+                                          f"{', '.join(result.trackers) or 'none'}: name one "
+                                          f"(--tracker)")
         tracker = next(iter(result.trackers))
-    markers = list(result.markers) if markers is None else list(markers)
+    markers = list(result.markers) if markers is None else list(dict.fromkeys(markers))
+    for kind, known, given in (("tracker", result.trackers, [tracker]),
+                               ("marker", result.markers, markers)):
+        unknown = [g for g in given if g not in known]
+        if unknown:
+            raise CalibrationError(where, f"the result has no {kind} {unknown[0]!r} (it has "
+                                          f"{', '.join(known) or 'none'})")
     cov = _covariance(result).to_numpy(float) * float(variance_factor) ** 2
     out = []
     for marker in markers:
@@ -486,6 +504,8 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
             noise_covariance(result, q, tracker, marker, 0.0, joint_sigma))
         block = pd.DataFrame({"row": np.arange(len(q)), "pose": ids, "tracker": tracker,
                               "marker": marker, "x": p[:, 0], "y": p[:, 1], "z": p[:, 2]})
+        for j, name in enumerate(result.arm.joint_names):
+            block[name] = q[:, j]
         d = np.sqrt(np.clip(np.einsum("nii->ni", C), 0.0, None))
         block["sx"], block["sy"], block["sz"] = d[:, 0], d[:, 1], d[:, 2]
         block["sigma"] = np.sqrt(np.clip(np.trace(C, axis1=1, axis2=2), 0.0, None) / 3.0)
@@ -501,14 +521,17 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
 
 
 def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str | None = None,
-                   markers=None, ids=None, joint_sigma="fit") -> Forecast:
+                   markers=None, ids=None, joint_sigma="fit", sensors=None) -> Forecast:
     """:func:`predict_configurations` of a result folder (``probcal predict``), with the
     covariance scaled as ``uncertainty`` says ('scaled': by the fit's s0; 'cv': s0 times
     the cross-validated factor of ``calibrate --predictive-cv``; 'stated') and each row's
     joints beyond the calibrated ranges (fit.yaml ``joint_ranges``) named.
     ``joint_sigma``: the revolute joints' reading noise (rad), or 'fit': the one the fit
-    was made with (fit.yaml ``joint_sigma``, from ``calibrate --joint-sigma``), none when
-    fit.yaml does not record one (a note says so)."""
+    was made with (fit.yaml ``joint_sigma``, from ``calibrate --joint-sigma``); ``sensors``
+    (a dataset's, e.g. the one the configurations come from): its joint noise, the
+    revolute one replaced by the fit's as ``probcal evaluate`` does; without either, none
+    (a note says so). A result folder without fit.yaml is refused: neither s0, nor the
+    calibrated ranges, nor the parameters estimated only in combination are known."""
     from probcal.analysis.ranges import outside_ranges, ranges_in_units
     from probcal.errors import ArgumentError
 
@@ -516,6 +539,11 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
         raise ArgumentError(None, f"uncertainty must be one of "
                                   f"{', '.join(PREDICT_UNCERTAINTY)}, got {uncertainty!r}")
     path = Path(result_path)
+    if path.is_dir() and not (path / "fit.yaml").is_file():
+        raise CalibrationError(path / "fit.yaml", "missing: without it neither s0, nor the "
+                                                  "calibrated joint ranges, nor the "
+                                                  "parameters estimated in combination are "
+                                                  "known")
     model = load_result_model(path)
     notes, factor = [], 1.0
     if uncertainty in ("scaled", "cv"):
@@ -536,25 +564,37 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
         notes.append("with the result's deflection.yaml: the joints deflect under the load "
                      "at each configuration")
     arm = model.arm
+    recorded = model.fit.get("joint_sigma")
     if isinstance(joint_sigma, str) and joint_sigma == "fit":
-        recorded = model.fit.get("joint_sigma")
-        sigma = 0.0 if recorded is None else float(recorded) * arm.units.angle_scale
-        if recorded is None:
-            notes.append("no joint-reading noise: fit.yaml records none (calibrated without "
-                         "--joint-sigma); give --joint-sigma to add it")
+        sigma = None if recorded is None else float(recorded) * arm.units.angle_scale
     else:
         sigma = float(joint_sigma)
         if not (np.isfinite(sigma) and sigma >= 0):
             raise ArgumentError(None, f"joint_sigma must be 'fit' or >= 0 rad, got "
                                       f"{joint_sigma!r}")
+    if sensors is not None:
+        sigmas = sensors.joint_sigmas(arm)
+        if sigma is not None:
+            sigmas = np.where(arm.revolute_mask, sigma, sigmas)
+    else:
+        sigmas = np.where(arm.revolute_mask, sigma or 0.0, 0.0)
+    if not np.any(sigmas > 0):
+        notes.append("no joint-reading noise: " + (
+            "fit.yaml records none (calibrated without --joint-sigma) and no dataset gives "
+            "one; give --joint-sigma to add it" if sigma is None else "--joint-sigma 0"))
     table = predict_configurations(model, q, tracker=tracker, markers=markers,
-                                   variance_factor=factor, joint_sigma=np.where(
-                                       arm.revolute_mask, sigma, 0.0), ids=ids)
-    if sigma > 0:
-        notes.append(f"sigma includes the revolute joints' reading noise "
-                     f"{sigma / arm.units.angle_scale:.4g} {arm.units.angle} (the arm's "
-                     f"actual angles about its readings); sigma_calibration is the "
-                     f"calibration's part alone")
+                                   variance_factor=factor, joint_sigma=sigmas, ids=ids)
+    rev = sigmas[arm.revolute_mask]
+    if rev.size and rev.max() > 0:
+        a, unit = arm.units.angle_scale, arm.units.angle
+        source = ("the fit's (--joint-sigma)" if sigma is not None and joint_sigma == "fit"
+                  else "as given" if sigma is not None else "the dataset's sensors.yaml")
+        notes.append(f"sigma includes the revolute joints' reading noise {rev.max() / a:.4g} "
+                     f"{unit}, {source}" + ("" if factor == 1.0 else
+                                          f" ({factor * rev.max() / a:.4g} {unit} once "
+                                          f"scaled by {factor:.3g})")
+                     + ": the arm's actual angles about its readings; sigma_calibration is "
+                       "the calibration's part alone")
     ranges = model.fit.get("joint_ranges")
     if ranges:
         si = ranges_in_units(ranges, arm, arm.units, to_si=True)

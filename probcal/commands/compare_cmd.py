@@ -48,6 +48,8 @@ def register(sub):
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from probcal.analysis.comparison import compare_many, compare_results
     from probcal.dataset import (check_not_input, check_output_file, check_png_target,
                                  write_csv_atomic)
@@ -77,6 +79,11 @@ def run(args) -> int:
             print(f"wrote {args.plot}")
         return 0
     comparison = compare_results(args.a, args.b, **kwargs)
+    if args.postures is not None and not Path(args.postures).is_dir():
+        from probcal.design import unit_hint
+        hint = unit_hint(comparison._q, comparison._arms[0], args.postures)
+        if hint:
+            comparison.notes.insert(0, hint)
     print(comparison.text())
     if args.out:
         write_csv_atomic(args.out, comparison.table_in_units())

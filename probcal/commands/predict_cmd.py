@@ -33,23 +33,40 @@ def register(sub):
                         "stated")
     p.add_argument("--joint-sigma", metavar="SIGMA|fit", default="fit",
                    help="revolute joint-reading noise to add (the arm's actual angles "
-                        "scatter about its readings), e.g. 0.5mrad, 0 for none; default: "
-                        "the one the fit was made with (calibrate --joint-sigma), else none")
-    p.add_argument("--out", help="CSV of every configuration and marker: x, y, z, sx, sy, "
-                                 "sz, sigma, sigma_max, sigma_calibration, the covariance "
-                                 "c00..c22 and outside_range, in the result's units "
-                                 "(written atomically)")
+                        "scatter about its readings), e.g. 0.5mrad (a bare number is in the "
+                        "result's angle unit), 0 for none; scaled like the covariance. "
+                        "Default: the one the fit was made with (calibrate --joint-sigma), "
+                        "else, for a dataset CONFIGURATIONS, its sensors.yaml one (as "
+                        "'probcal evaluate'), else none")
+    p.add_argument("--out", help="CSV of every configuration and marker: pose, tracker, "
+                                 "marker, x, y, z, the joint readings, sx, sy, sz, sigma "
+                                 "(the RMS per axis), sigma_max, sigma_calibration, the "
+                                 "covariance c00..c22 (length unit squared) and "
+                                 "outside_range, in the result's units (written atomically)")
     p.add_argument("--plot", metavar="PNG", help=HELP_PLOT)
     p.set_defaults(func=run)
 
 
+def _is_zero(text: str, units) -> bool:
+    """``--joint-sigma 0``, ``0deg``, ``0 mrad``: no joint noise."""
+    from probcal.errors import ProbcalError
+    from probcal.importers import parse_quantity
+    try:
+        return parse_quantity(text, "angle", units.angle) == 0
+    except ProbcalError:
+        return False                      # parse_joint_sigma then names the problem
+
+
 def run(args) -> int:
+    from pathlib import Path
+
     from probcal.analysis.prediction import predict_result
     from probcal.choices import parse_joint_sigma
     from probcal.errors import ProbcalError
     from probcal.dataset import (check_not_input, check_output_file, check_png_target,
                                  write_csv_atomic)
-    from probcal.design import read_postures
+    from probcal.dataset import load
+    from probcal.design import read_postures, unit_hint
     from probcal.results import load_result
 
     if args.plot:
@@ -61,17 +78,22 @@ def run(args) -> int:
     arm = load_result(args.result, frames_required=False)["arm"]
     sigma = args.joint_sigma
     if sigma != "fit":
-        sigma = 0.0 if sigma.strip() in ("0", "0.0") else parse_joint_sigma(sigma, arm.units)
-        if sigma == "auto":
+        if sigma.strip() == "auto":
             raise ProbcalError(None, "--joint-sigma: give a value, 0 or fit (auto chooses "
                                      "one when calibrating)")
+        sigma = 0.0 if _is_zero(sigma, arm.units) else parse_joint_sigma(sigma, arm.units)
     q, _, ids = read_postures(args.configurations, arm)
+    sensors = load(args.configurations).sensors if Path(args.configurations).is_dir() \
+        else None
     forecast = predict_result(args.result, q, uncertainty=args.uncertainty,
                               tracker=args.tracker, markers=args.markers, ids=ids,
-                              joint_sigma=sigma)
+                              joint_sigma=sigma, sensors=sensors)
+    hint = unit_hint(q, arm, args.configurations) if sensors is None else None
+    if hint:
+        forecast.notes.insert(0, hint)
     print(forecast.text(arm.units))
     if args.out:
-        write_csv_atomic(args.out, forecast.table_in_units(arm.units))
+        write_csv_atomic(args.out, forecast.table_in_units(arm.units, arm))
         print(f"wrote {args.out}")
     if args.plot:
         forecast.plot(args.plot)
