@@ -328,9 +328,9 @@ def parse_prior(text, units: Units) -> tuple:
     return length, angle
 
 
-def parse_joint_sigma(text, units: Units) -> float | str:
+def parse_joint_sigma(text, units: Units, *, allow_zero: bool = False) -> float | str:
     """``auto``, or a revolute joint sigma (a bare number in ``units``' angle, or with a
-    unit: ``0.5mrad``) -> "auto" or rad."""
+    unit: ``0.5mrad``) -> "auto" or rad; with ``allow_zero``, 0 (no joint noise) too."""
     from probcal.importers import parse_quantity
 
     if str(text).strip() == "auto":
@@ -339,6 +339,8 @@ def parse_joint_sigma(text, units: Units) -> float | str:
         sigma = parse_quantity(text, "angle", units.angle)
     except ProbcalError as e:
         raise ProbcalError(None, f"--joint-sigma: {e.message}") from None
+    if allow_zero and sigma == 0:
+        return 0.0
     if not sigma > 0:
         raise ProbcalError(None, f"--joint-sigma must be positive, got {text}")
     if not sigma < MAX_JOINT_SIGMA:

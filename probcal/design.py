@@ -282,8 +282,16 @@ def write_configurations(path, arm: Arm, q) -> None:
 def read_configurations(path, arm: Arm) -> np.ndarray:
     """Configurations (K, n, SI) from a CSV written by :func:`write_configurations`: one
     row per configuration, in order, one column per joint of ``arm`` in its units and
-    optionally ``pose`` (its ids are not used); any other column, a row of another length
-    than the header, a missing or non-numeric value is a DatasetError naming the file."""
+    optionally ``pose`` (its ids are not used here: :func:`read_configurations_with_ids`);
+    any other column, a row of another length than the header, a missing or non-numeric
+    value is a DatasetError naming the file."""
+    return read_configurations_with_ids(path, arm)[0]
+
+
+def read_configurations_with_ids(path, arm: Arm) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`read_configurations` and an id per configuration: the ``pose`` column's
+    (as text), else the row order from 0. Both from the same parsed rows, so blank or
+    all-empty lines cannot shift one against the other."""
     import csv
 
     import io
@@ -325,7 +333,13 @@ def read_configurations(path, arm: Arm) -> np.ndarray:
             if not np.isfinite(q[r, j]):
                 raise DatasetError(path, f"row {r + 2}, column {arm.joint_names[j]}: not a "
                                          f"number ({fields[c]!r})")
-    return q * joint_scales(arm)
+    if "pose" in header:
+        text = pd.Series([f[header.index("pose")].strip() for f in rows[1:]])
+        number = pd.to_numeric(text, errors="coerce")
+        ids = (number if number.notna().all() else text).to_numpy()
+    else:
+        ids = np.arange(len(q))
+    return q * joint_scales(arm), ids
 
 
 def read_postures(path, arm: Arm, whose: str = "the result's arm"
@@ -352,7 +366,7 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
         first = ds.poses.drop_duplicates("pose")
         return first[arm.joint_names].to_numpy(float), f"the poses of {path}", \
             first["pose"].to_numpy()
-    q = read_configurations(path, arm)
+    q, ids = read_configurations_with_ids(path, arm)
     lim = arm.limits()
     bad = np.argwhere((q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9))
     if len(bad):
@@ -364,9 +378,6 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
                                  f"outside its limits [{lim[j, 0] / s:.6g}, "
                                  f"{lim[j, 1] / s:.6g}] {unit} (the file is read in the "
                                  f"arm's units, {arm.units.length} and {arm.units.angle})")
-    header = pd.read_csv(path, nrows=0).columns.str.strip()
-    ids = pd.read_csv(path, skipinitialspace=True)["pose"].to_numpy() if "pose" in header \
-        else np.arange(len(q))
     return q, f"the configurations of {path}", ids
 
 

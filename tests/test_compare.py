@@ -73,27 +73,32 @@ def test_two_calibrations_of_one_truth_agree_and_the_test_is_the_independent_one
     assert same.positions["position_max"] < 1e-12
 
 
-def test_the_expected_gap_is_the_covariances_own(results):
-    """The RMS gap 'the two uncertainties alone' would give, against a Monte Carlo: B's
-    estimated DH parameters drawn from its (scaled) covariance, compared with B itself."""
+def _expected_against_monte_carlo(folder, postures: int):
+    """The RMS gaps (aligned, frame 0) between a result and its own arm.yaml that its
+    covariance alone gives (compare's linearization), and a Monte Carlo of the same: the
+    DH parameters the positions depend on drawn from that (scaled) covariance."""
     from probcal.analysis import comparison as cmp
-    b = cmp._read_side(results["B"], "scaled")
-    exact = cmp._Side(path=b.path, arm=b.arm, values=b.values, kinds=b.kinds,
-                      status=b.status, covariance=b.covariance * 0.0,
-                      variance_factor=1.0, fit={})
-    q = np.random.default_rng(4).uniform(-1.0, 1.0, size=(150, b.arm.n))
-    expected, expected0 = cmp._expected_rms(exact, b, q)
-    names = list(b.covariance.index)
+    b = cmp._read_side(folder, "scaled")
+    exact = cmp._exact_side(folder / "arm.yaml")
+    q = np.random.default_rng(4).uniform(-1.0, 1.0, size=(postures, b.arm.n))
+    expected = cmp._expected_rms(exact, b, q)
+    cov = b.covariance if b.position_covariance is None else b.position_covariance
+    names = [n for n in cov.index if n in b.arm.param_names]
     idx = [b.arm.param_names.index(n) for n in names]
-    draws = np.random.default_rng(5).multivariate_normal(np.zeros(len(names)),
-                                                         b.covariance.to_numpy(), size=300)
+    draws = np.random.default_rng(5).multivariate_normal(
+        np.zeros(len(names)), cov.loc[names, names].to_numpy(), size=300)
     sq = np.zeros(2)
     for d in draws:
         x = b.arm.params.copy()
         x[idx] += d
         aligned, raw, _ = cmp._gaps(b.arm, b.arm.with_params(x), q)
         sq += [np.mean(np.sum(aligned ** 2, 1)), np.mean(np.sum(raw ** 2, 1))]
-    mc = np.sqrt(sq / len(draws))
+    return expected, np.sqrt(sq / len(draws))
+
+
+def test_the_expected_gap_is_the_covariances_own(results):
+    """The RMS gap 'the two uncertainties alone' would give, against a Monte Carlo."""
+    (expected, expected0), mc = _expected_against_monte_carlo(results["B"], 150)
     assert mc[0] == pytest.approx(expected, rel=0.12)
     assert mc[1] == pytest.approx(expected0, rel=0.12)
     assert expected < expected0
@@ -345,3 +350,18 @@ def test_every_pair_of_several_results(results, tmp_path, capsys):
     df = pd.read_csv(out)
     assert len(df) == 3 and (df["unit"] == "m").all()
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_expected_gap_counts_the_parameters_estimated_in_combination(tmp_path):
+    """puma560: j2.d is estimated only in combination (covariance.csv leaves it out,
+    prediction_covariance.csv keeps it). The RMS the covariance alone gives must be the
+    full covariance's, as a Monte Carlo over prediction_covariance.csv's DH block says."""
+    from probcal.analysis import comparison as cmp
+    ds = simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 3, poses=120)
+    r = calibrate(ds)
+    assert r.fit["combined"]
+    write_result(r, tmp_path / "R")
+    assert cmp._read_side(tmp_path / "R", "scaled").position_covariance is not None
+    (expected, expected0), mc = _expected_against_monte_carlo(tmp_path / "R", 100)
+    assert mc[0] == pytest.approx(expected, rel=0.12)
+    assert mc[1] == pytest.approx(expected0, rel=0.12)

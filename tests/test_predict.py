@@ -138,6 +138,8 @@ def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, c
     assert "no joint-reading noise" in capsys.readouterr().out
     assert main(["predict", str(result), str(plan), "--joint-sigma", "0mrad"]) == 0
     assert "--joint-sigma 0" in capsys.readouterr().out
+    none = prediction.predict_at(result, data, joint_sigma="0")      # none, at all joints
+    np.testing.assert_allclose(none.table["sigma"], none.table["sigma_calibration"])
     # a plan's own pose ids; one whose readings all look like radians gets a note
     raw = pd.read_csv(plan)
     raw["pose"] = [100, 101, 102, 103]
@@ -169,6 +171,7 @@ def test_bad_input_is_one_line(fitted, tmp_path, capsys):
     assert "--joint-sigma" in error(str(result), str(plan), "--joint-sigma", "auto")
     assert "--joint-sigma" in error(str(result), str(plan), "--joint-sigma", "-1deg")
     assert "does not exist" in error(str(result), str(tmp_path / "none.csv"))
+    assert "is a file: give a result folder" in error(str(plan), str(plan))
     assert "frames.yaml" in error(str(result), str(plan), "--markers", "m9")
     import shutil
     shutil.copytree(result, tmp_path / "nofit")
@@ -178,3 +181,19 @@ def test_bad_input_is_one_line(fitted, tmp_path, capsys):
     other = tmp_path / "puma"
     write(simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 0, poses=10), other)
     assert "not the result's arm" in error(str(result), str(other))
+
+
+def test_a_plan_with_empty_lines_and_repeated_ids(fitted, tmp_path, capsys):
+    """An all-empty line (',,,' as a spreadsheet writes it) is skipped for the readings
+    and the ids alike; the extrapolation line counts configurations, not distinct ids."""
+    data, result = fitted[0]
+    arm = load(data).arm
+    names = ",".join(arm.joint_names)
+    empty = "," * arm.n
+    plan = tmp_path / "plan.csv"
+    rows = ["7," + ",".join(["0"] * arm.n), empty, "7," + ",".join(["0"] * arm.n),
+            "7,0,89," + ",".join(["0"] * (arm.n - 2)),
+            "7,0,89," + ",".join(["0"] * (arm.n - 2))]
+    plan.write_text(f"pose,{names}\n" + "\n".join(rows) + "\n")
+    assert main(["predict", str(result), str(plan)]) == 0
+    assert "2 of 4 configurations beyond" in capsys.readouterr().out

@@ -71,6 +71,9 @@ class _Side:
     fit: dict
     deflection: object = None
     ranges: dict | None = None     # fit.yaml joint_ranges, SI
+    #: covariance of the DH parameters the positions depend on (SI, scaled like
+    #: ``covariance``): with the ``combined`` ones when prediction_covariance.csv has them
+    position_covariance: pd.DataFrame | None = None
 
 
 def _exact_side(path: Path) -> _Side:
@@ -120,6 +123,13 @@ def _read_side(path, uncertainty: str) -> _Side:
     s = np.array([u.scale(kinds[n]) for n in names])
     cov = pd.DataFrame(cov.loc[names, names].to_numpy(float) * np.outer(s, s),
                        index=names, columns=names)
+    full = r.get("prediction_covariance")
+    pos_cov = None
+    if combined and full is not None and combined <= set(full.index):
+        pn = [n for n in full.index if n in kinds]         # DH and deflection terms
+        ps = np.array([u.scale(kinds[n]) for n in pn])
+        pos_cov = pd.DataFrame(full.loc[pn, pn].to_numpy(float) * np.outer(ps, ps),
+                               index=pn, columns=pn)
     chi2, dof = fit.get("chi2"), fit.get("dof")
     s0 = float(np.sqrt(chi2 / dof)) if chi2 is not None and dof else float("nan")
     if uncertainty == "scaled":
@@ -128,11 +138,13 @@ def _read_side(path, uncertainty: str) -> _Side:
                                                       "covariance by: compare with "
                                                       "--uncertainty stated")
         cov = cov * s0 ** 2
+        pos_cov = None if pos_cov is None else pos_cov * s0 ** 2
     ranges = fit.get("joint_ranges")
     side = _Side(path=path, arm=arm, values=values, kinds=kinds, status=status,
                  covariance=cov, variance_factor=s0, fit=fit, deflection=deflection,
                  ranges=None if ranges is None else ranges_in_units(ranges, arm, u,
-                                                                    to_si=True))
+                                                                    to_si=True),
+                 position_covariance=pos_cov)
     if deflection is not None:
         _unload(side)
     return side
@@ -141,22 +153,29 @@ def _read_side(path, uncertainty: str) -> _Side:
 def _unload(side: _Side) -> None:
     """Move each deflecting joint's ``theta_offset`` from the poses' mean deflection to no
     load: ``theta_0 = theta - c mbar - b tbar`` (docs/format.md, deflection.yaml), with the
-    covariance through the same linear map."""
+    covariances through the same linear map."""
     d, arm = side.deflection, side.arm
-    names = list(side.covariance.index)
-    M = np.eye(len(names))
+    terms = []
     for k, j in enumerate(d.joints):
-        joint = arm.joints[j].name
-        theta = f"{joint}.theta_offset"
+        theta = f"{arm.joints[j].name}.theta_offset"
         c, b = d.names(arm)[2 * k:2 * k + 2]
         mbar, tbar = d.reference[2 * k:2 * k + 2]
         side.values[theta] -= (side.values[c] * mbar + side.values[b] * tbar)
-        if theta in names:
-            for term, mean in ((c, mbar), (b, tbar)):
-                if term in names:
-                    M[names.index(theta), names.index(term)] -= mean
-    side.covariance = pd.DataFrame(M @ side.covariance.to_numpy() @ M.T, index=names,
-                                   columns=names)
+        terms.append((theta, ((c, mbar), (b, tbar))))
+
+    def mapped(cov: pd.DataFrame) -> pd.DataFrame:
+        names = list(cov.index)
+        M = np.eye(len(names))
+        for theta, pairs in terms:
+            if theta in names:
+                for term, mean in pairs:
+                    if term in names:
+                        M[names.index(theta), names.index(term)] -= mean
+        return pd.DataFrame(M @ cov.to_numpy() @ M.T, index=names, columns=names)
+
+    side.covariance = mapped(side.covariance)
+    if side.position_covariance is not None:
+        side.position_covariance = mapped(side.position_covariance)
     side.arm = arm.with_params([side.values[n] for n in arm.param_names])
 
 
@@ -190,8 +209,8 @@ class Comparison:
     variance_factors: tuple
     notes: list = field(default_factory=list)
     exact: tuple = (False, False)  # A, B given as an arm.yaml (no covariance)
-    _arms: tuple = ()              # the two arms compared (SI, without load), for plot
-    _q: np.ndarray | None = None   # the postures, for plot
+    arms: tuple = ()               # the two arms compared (SI, without load)
+    postures: np.ndarray | None = None   # (N, n) the joint readings compared at (SI)
 
     def table_in_units(self) -> pd.DataFrame:
         """``table`` with values, standard deviations and differences in A's units."""
@@ -285,7 +304,7 @@ class Comparison:
             if test["dof"] else ""), fontsize=9)
         pos = self.positions
         if pos:
-            gaps, raw, _ = _gaps(*self._arms, self._q)
+            gaps, raw, _ = _gaps(*self.arms, self.postures)
             g = 1e3 * np.linalg.norm(gaps if pos["aligned"] else raw, axis=1)
             a2.hist(g, bins=30, color="tab:blue", alpha=0.8)
             a2.axvline(1e3 * (pos["position_rms"] if pos["aligned"]
@@ -387,7 +406,7 @@ def _postures(a: _Side, b: _Side, postures, samples: int, seed: int) -> tuple[np
         from probcal.design import read_postures
         return read_postures(postures, arm, "A's arm")[:2]
     if samples < 1:
-        raise ArgumentError(None, f"samples must be at least 1, got {samples}")
+        raise ArgumentError(None, f"samples (--samples) must be at least 1, got {samples}")
     lim = arm.limits()
     source = "random in the joint limits"
     # a result fitted at one configuration (JMM: one clamped pose) has ranges of zero
@@ -453,7 +472,9 @@ def _expected_rms(a: _Side, b: _Side, q: np.ndarray, step: float = 1e-6) -> tupl
     the gaps' Jacobians by central differences of the DH parameters (SI)."""
     total = np.zeros(2)
     for side, other, first in ((a, b, True), (b, a, False)):
-        names = [n for n in side.covariance.index if n in side.arm.param_names]
+        cov = side.covariance if side.position_covariance is None else \
+            side.position_covariance
+        names = [n for n in cov.index if n in side.arm.param_names]
         if not names:
             continue
         base = side.arm.params
@@ -469,7 +490,7 @@ def _expected_rms(a: _Side, b: _Side, q: np.ndarray, step: float = 1e-6) -> tupl
                 g.append(np.concatenate([v.ravel() for v in _gaps(*pair, q)[:2]]))
             cols.append((g[0] - g[1]) / (2 * step))
         J = np.array(cols).T                         # (2 * 3N, k): aligned rows, frame 0
-        C = side.covariance.loc[names, names].to_numpy()
+        C = cov.loc[names, names].to_numpy()
         m = 3 * len(q)
         for i, rows in enumerate((slice(0, m), slice(m, 2 * m))):
             Ji = J[rows]
@@ -537,6 +558,11 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
             notes.append(f"{side} was fitted with the {s.fit['robust']} kernel: its chi2 is "
                          f"the robust cost, so its s0 understates the residuals' scatter")
     q, source = _postures(A, B, postures, samples, seed)
+    if postures is not None and not Path(postures).is_dir():
+        from probcal.design import unit_hint
+        hint = unit_hint(q, A.arm, postures)
+        if hint:
+            notes.insert(0, hint)
     positions = _position_differences(A, B, q)
     positions["source"] = source
     test = _test(table, A, B)
@@ -561,7 +587,7 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
     return Comparison(a=A.path, b=B.path, units=A.arm.units, uncertainty=uncertainty,
                       table=table, test=test, positions=positions,
                       variance_factors=(A.variance_factor, B.variance_factor), notes=notes,
-                      exact=tuple(exact), _arms=(A.arm, B.arm), _q=q)
+                      exact=tuple(exact), arms=(A.arm, B.arm), postures=q)
 
 
 @dataclass
@@ -574,6 +600,8 @@ class Pairs:
     table: pd.DataFrame
     units: Units
     uncertainty: str
+    exact: tuple = ()              # per path: an arm.yaml (no covariance)
+    notes: list = field(default_factory=list)
 
     def table_in_units(self) -> pd.DataFrame:
         """``table`` with its lengths in the first result's unit (column ``unit``)."""
@@ -590,7 +618,9 @@ class Pairs:
         how = ("scaled by each fit's chi2/dof" if self.uncertainty == "scaled"
                else "as stated")
         lines = [f"comparison of {len(names)} results, every pair (the covariances {how}):"]
-        lines.extend(f"  {label[n]} {n}" for n in names)
+        exact = self.exact or (False,) * len(names)
+        lines.extend(f"  {label[n]} {n}" + (" (an arm.yaml: exact)" if e else "")
+                     for n, e in zip(names, exact))
         lines.append(f"  {'pair':<9} {'chi2':>9} {'dof':>4} {'p':>9}  {'largest z':<32} "
                      f"{'aligned RMS':>13} {'expected':>11}")
         for _, r in self.table.iterrows():
@@ -616,6 +646,7 @@ class Pairs:
             lines.append(f"  {label[n]:<6}" + "".join(
                 f"{'-':>9}" if i == j else f"{P[i, j]:>9.2g}" if np.isfinite(P[i, j])
                 else f"{'':>9}" for j in range(k)))
+        lines.extend(f"note: {x}" for x in self.notes)
         return "\n".join(lines)
 
     def plot(self, path, title: str = "") -> Path:
@@ -661,12 +692,15 @@ def compare_many(paths, *, uncertainty: str = "scaled", postures=None,
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise ArgumentError(None, f"compare needs at least two results, got {len(paths)}")
-    rows, units = [], None
+    rows, units, exact, notes = [], None, [False] * len(paths), []
     for i in range(len(paths)):
         for j in range(i + 1, len(paths)):
             c = compare_results(paths[i], paths[j], uncertainty=uncertainty,
                                 postures=postures, samples=samples, seed=seed)
             units = units or c.units
+            exact[i], exact[j] = c.exact
+            notes.extend(n for n in c.notes if n.startswith("every revolute reading")
+                         and n not in notes)
             t, pos = c.test, c.positions
             rows.append({"a": str(paths[i]), "b": str(paths[j]),
                          "parameters": t["parameters"], "dof": t["dof"], "chi2": t["chi2"],
@@ -676,4 +710,5 @@ def compare_many(paths, *, uncertainty: str = "scaled", postures=None,
                          "expected_position_rms": pos["expected_position_rms"],
                          "frame0_position_rms": pos["frame0_position_rms"],
                          "aligned": pos["aligned"]})
-    return Pairs(paths=paths, table=pd.DataFrame(rows), units=units, uncertainty=uncertainty)
+    return Pairs(paths=paths, table=pd.DataFrame(rows), units=units, uncertainty=uncertainty,
+                 exact=tuple(exact), notes=notes)

@@ -378,9 +378,13 @@ class Forecast:
     uncertainty: str
     factor: float
     notes: list
+    arm: object = None             # the result's arm (its units are the output's)
 
-    def table_in_units(self, units, arm=None) -> pd.DataFrame:
-        """``table`` in ``units`` (lengths, m^2 -> unit^2; with ``arm``, the joints)."""
+    def table_in_units(self, units=None, arm=None) -> pd.DataFrame:
+        """``table`` in ``units`` (default the result's: lengths, m^2 -> unit^2, and with
+        ``arm``, default the result's, the joint readings)."""
+        arm = arm or self.arm
+        units = units or arm.units
         out = self.table.copy()
         s = units.length_scale
         if arm is not None:
@@ -431,7 +435,8 @@ class Forecast:
                 "cv": f"scaled by s0 k = {self.factor:.3g} (for configurations not "
                       f"calibrated at)"}[self.uncertainty]
 
-    def text(self, units) -> str:
+    def text(self, units=None) -> str:
+        units = units or self.arm.units
         lu, s = units.length, units.length_scale
         label = self._label()
         t = self.table
@@ -453,7 +458,7 @@ class Forecast:
         if "outside_range" in t:
             out = t["outside_range"] != ""
             if out.any():
-                k = int(t.loc[out, "pose"].nunique())
+                k = int(out.sum() // max(t.groupby(["tracker", "marker"]).ngroups, 1))
                 lines.append(f"  {k} of {n} configurations beyond the calibrated joint ranges "
                              f"(extrapolation): median sigma {t.sigma[out].median() / s:.4g} "
                              f"{lu} against {t.sigma[~out].median() / s:.4g} {lu} inside"
@@ -572,7 +577,9 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
         if not (np.isfinite(sigma) and sigma >= 0):
             raise ArgumentError(None, f"joint_sigma must be 'fit' or >= 0 rad, got "
                                       f"{joint_sigma!r}")
-    if sensors is not None:
+    if sigma == 0:                                  # asked for none: none at all
+        sigmas = np.zeros(arm.n)
+    elif sensors is not None:
         sigmas = sensors.joint_sigmas(arm)
         if sigma is not None:
             sigmas = np.where(arm.revolute_mask, sigma, sigmas)
@@ -602,4 +609,38 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
         table["outside_range"] = per_pose[table["row"].to_numpy()]
     table = table.drop(columns="row")
     return Forecast(result=path, table=table, uncertainty=uncertainty, factor=factor,
-                    notes=notes)
+                    notes=notes, arm=arm)
+
+
+def predict_at(result_path, configurations, *, uncertainty: str = "scaled",
+               tracker: str | None = None, markers=None, joint_sigma="fit") -> Forecast:
+    """``probcal predict``: :func:`predict_result` at ``configurations``, a dataset folder
+    (its poses' readings and ids; its sensors.yaml joint noise when the fit records none)
+    or a configurations CSV (read in the result's units; a note when it looks like
+    radians). ``joint_sigma``: 'fit', a value in rad, or a text such as ``0.5mrad`` (a
+    bare number in the result's angle unit; 0 for none)."""
+    from probcal.choices import parse_joint_sigma
+    from probcal.dataset import load, load_arm
+    from probcal.design import read_postures, unit_hint
+    from probcal.errors import ArgumentError, DatasetError
+
+    path = Path(result_path)
+    if not (path / "arm.yaml").is_file():
+        raise DatasetError(path, "is a file: give a result folder" if path.is_file() else
+                           "result folder does not exist" if not path.is_dir() else
+                           "has no arm.yaml: not a probcal result folder")
+    arm = load_arm(path / "arm.yaml")
+    if isinstance(joint_sigma, str) and joint_sigma != "fit":
+        joint_sigma = parse_joint_sigma(joint_sigma, arm.units, allow_zero=True)
+        if joint_sigma == "auto":
+            raise ArgumentError(None, "--joint-sigma: give a value, 0 or fit (auto chooses "
+                                      "one when calibrating)")
+    q, _, ids = read_postures(configurations, arm)
+    sensors = load(configurations).sensors if Path(configurations).is_dir() else None
+    forecast = predict_result(path, q, uncertainty=uncertainty, tracker=tracker,
+                              markers=markers, ids=ids, joint_sigma=joint_sigma,
+                              sensors=sensors)
+    hint = None if sensors is not None else unit_hint(q, arm, configurations)
+    if hint:
+        forecast.notes.insert(0, hint)
+    return forecast

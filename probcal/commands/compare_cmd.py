@@ -37,7 +37,7 @@ def register(sub):
                    help="compare the last DH frame at these postures: a dataset folder's "
                         "poses.csv, or a configurations CSV ('probcal design'); default: "
                         "random postures in the joint ranges both were calibrated over")
-    p.add_argument("--samples", type=int, default=1000,
+    p.add_argument("--samples", type=int, default=None,
                    help="number of random postures (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random postures "
                                                        "(default 0)")
@@ -48,8 +48,6 @@ def register(sub):
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from probcal.analysis.comparison import compare_many, compare_results
     from probcal.dataset import (check_not_input, check_output_file, check_png_target,
                                  write_csv_atomic)
@@ -63,10 +61,12 @@ def run(args) -> int:
     if args.out:
         check_output_file(args.out)
         check_not_input(args.out, inputs)
-    if args.postures is not None and args.samples != 1000:
+    if args.postures is not None and args.samples is not None:
         raise ProbcalError(None, "--samples sets the number of random postures: not with "
                                  "--postures")
-    kwargs = dict(uncertainty=args.uncertainty, postures=args.postures, samples=args.samples,
+    from probcal.analysis.comparison import DEFAULT_SAMPLES
+    kwargs = dict(uncertainty=args.uncertainty, postures=args.postures,
+                  samples=DEFAULT_SAMPLES if args.samples is None else args.samples,
                   seed=args.seed)
     if args.more:
         pairs = compare_many([args.a, args.b, *args.more], **kwargs)
@@ -79,11 +79,6 @@ def run(args) -> int:
             print(f"wrote {args.plot}")
         return 0
     comparison = compare_results(args.a, args.b, **kwargs)
-    if args.postures is not None and not Path(args.postures).is_dir():
-        from probcal.design import unit_hint
-        hint = unit_hint(comparison._q, comparison._arms[0], args.postures)
-        if hint:
-            comparison.notes.insert(0, hint)
     print(comparison.text())
     if args.out:
         write_csv_atomic(args.out, comparison.table_in_units())

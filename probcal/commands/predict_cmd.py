@@ -47,53 +47,24 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def _is_zero(text: str, units) -> bool:
-    """``--joint-sigma 0``, ``0deg``, ``0 mrad``: no joint noise."""
-    from probcal.errors import ProbcalError
-    from probcal.importers import parse_quantity
-    try:
-        return parse_quantity(text, "angle", units.angle) == 0
-    except ProbcalError:
-        return False                      # parse_joint_sigma then names the problem
-
-
 def run(args) -> int:
-    from pathlib import Path
-
-    from probcal.analysis.prediction import predict_result
-    from probcal.choices import parse_joint_sigma
-    from probcal.errors import ProbcalError
+    from probcal.analysis.prediction import predict_at
     from probcal.dataset import (check_not_input, check_output_file, check_png_target,
                                  write_csv_atomic)
-    from probcal.dataset import load
-    from probcal.design import read_postures, unit_hint
-    from probcal.results import load_result
 
+    inputs = (("CONFIGURATIONS", args.configurations),)
     if args.plot:
         check_png_target(args.plot, "--plot", {"--out": args.out})
-        check_not_input(args.plot, (("CONFIGURATIONS", args.configurations),), "--plot")
+        check_not_input(args.plot, inputs, "--plot")
     if args.out:
         check_output_file(args.out)
-        check_not_input(args.out, (("CONFIGURATIONS", args.configurations),))
-    arm = load_result(args.result, frames_required=False)["arm"]
-    sigma = args.joint_sigma
-    if sigma != "fit":
-        if sigma.strip() == "auto":
-            raise ProbcalError(None, "--joint-sigma: give a value, 0 or fit (auto chooses "
-                                     "one when calibrating)")
-        sigma = 0.0 if _is_zero(sigma, arm.units) else parse_joint_sigma(sigma, arm.units)
-    q, _, ids = read_postures(args.configurations, arm)
-    sensors = load(args.configurations).sensors if Path(args.configurations).is_dir() \
-        else None
-    forecast = predict_result(args.result, q, uncertainty=args.uncertainty,
-                              tracker=args.tracker, markers=args.markers, ids=ids,
-                              joint_sigma=sigma, sensors=sensors)
-    hint = unit_hint(q, arm, args.configurations) if sensors is None else None
-    if hint:
-        forecast.notes.insert(0, hint)
-    print(forecast.text(arm.units))
+        check_not_input(args.out, inputs)
+    forecast = predict_at(args.result, args.configurations, uncertainty=args.uncertainty,
+                          tracker=args.tracker, markers=args.markers,
+                          joint_sigma=args.joint_sigma)
+    print(forecast.text())
     if args.out:
-        write_csv_atomic(args.out, forecast.table_in_units(arm.units, arm))
+        write_csv_atomic(args.out, forecast.table_in_units())
         print(f"wrote {args.out}")
     if args.plot:
         forecast.plot(args.plot)
