@@ -381,6 +381,8 @@ def _rows(a: _Side, b: _Side) -> tuple[pd.DataFrame, list]:
 
 
 def _test(table: pd.DataFrame, a: _Side, b: _Side) -> dict:
+    """The chi-square of the compared rows' differences under ``Sigma_A + Sigma_B``, on
+    the directions that sum has (eigenvalues above :data:`RANK_TOL` of the largest)."""
     names = table.loc[table["status"] == "compared", "name"].to_list()
     if not names:
         return {"parameters": 0, "dof": 0, "chi2": np.nan, "p_value": np.nan}

@@ -62,3 +62,32 @@ def plan(args, arm):
                                  "are the poses)")
     return planned_configurations(arm, read_configurations(args.configurations, arm),
                                   file=args.configurations)
+
+
+def check_outputs(out, plot, inputs=()) -> None:
+    """Before any work: ``--out`` (a CSV) and ``--plot`` (a PNG) may be written, are not
+    one file, and overwrite none of the command's ``inputs`` ((name, path) pairs) nor a
+    result's or dataset's own files; a DatasetError otherwise."""
+    from probcal.dataset import check_not_input, check_output_file, check_png_target
+
+    if plot:
+        check_png_target(plot, "--plot", {"--out": out})
+        check_not_input(plot, inputs, "--plot")
+    if out:
+        check_output_file(out)
+        check_not_input(out, inputs)
+
+
+def print_and_write(outcome, out, plot) -> int:
+    """Print ``outcome.text()``, write ``outcome.table_in_units()`` to ``out`` and
+    ``outcome.plot`` to ``plot`` when given (atomically), saying so; 0."""
+    from probcal.dataset import write_csv_atomic
+
+    print(outcome.text())
+    if out:
+        write_csv_atomic(out, outcome.table_in_units())
+        print(f"wrote {out}")
+    if plot:
+        outcome.plot(plot)
+        print(f"wrote {plot}")
+    return 0

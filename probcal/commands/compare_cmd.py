@@ -48,42 +48,19 @@ def register(sub):
 
 
 def run(args) -> int:
-    from probcal.analysis.comparison import compare_many, compare_results
-    from probcal.dataset import (check_not_input, check_output_file, check_png_target,
-                                 write_csv_atomic)
+    from probcal.analysis.comparison import DEFAULT_SAMPLES, compare_many, compare_results
+    from probcal.commands.args import check_outputs, print_and_write
     from probcal.errors import ProbcalError
 
-    inputs = [("A", args.a), ("B", args.b), ("--postures", args.postures)] + [
-        (f"result {k + 3}", c) for k, c in enumerate(args.more)]
-    if args.plot:
-        check_png_target(args.plot, "--plot", {"--out": args.out})
-        check_not_input(args.plot, inputs, "--plot")
-    if args.out:
-        check_output_file(args.out)
-        check_not_input(args.out, inputs)
+    check_outputs(args.out, args.plot, [("A", args.a), ("B", args.b),
+                                        ("--postures", args.postures)]
+                  + [(f"result {k + 3}", c) for k, c in enumerate(args.more)])
     if args.postures is not None and args.samples is not None:
         raise ProbcalError(None, "--samples sets the number of random postures: not with "
                                  "--postures")
-    from probcal.analysis.comparison import DEFAULT_SAMPLES
     kwargs = dict(uncertainty=args.uncertainty, postures=args.postures,
                   samples=DEFAULT_SAMPLES if args.samples is None else args.samples,
                   seed=args.seed)
-    if args.more:
-        pairs = compare_many([args.a, args.b, *args.more], **kwargs)
-        print(pairs.text())
-        if args.out:
-            write_csv_atomic(args.out, pairs.table_in_units())
-            print(f"wrote {args.out}")
-        if args.plot:
-            pairs.plot(args.plot)
-            print(f"wrote {args.plot}")
-        return 0
-    comparison = compare_results(args.a, args.b, **kwargs)
-    print(comparison.text())
-    if args.out:
-        write_csv_atomic(args.out, comparison.table_in_units())
-        print(f"wrote {args.out}")
-    if args.plot:
-        comparison.plot(args.plot)
-        print(f"wrote {args.plot}")
-    return 0
+    outcome = compare_many([args.a, args.b, *args.more], **kwargs) if args.more else \
+        compare_results(args.a, args.b, **kwargs)
+    return print_and_write(outcome, args.out, args.plot)

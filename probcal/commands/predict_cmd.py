@@ -1,5 +1,5 @@
 """probcal predict RESULT CONFIGURATIONS [--tracker T] [--markers M ...]
-[--uncertainty scaled|cv|stated] [--out predicted.csv]"""
+[--uncertainty scaled|cv|stated] [--joint-sigma SIGMA|fit] [--out predicted.csv] [--plot PNG]"""
 from __future__ import annotations
 
 HELP_PLOT = ("figure of every configuration's predicted 1-sigma per marker, with and without "
@@ -49,24 +49,10 @@ def register(sub):
 
 def run(args) -> int:
     from probcal.analysis.prediction import predict_at
-    from probcal.dataset import (check_not_input, check_output_file, check_png_target,
-                                 write_csv_atomic)
+    from probcal.commands.args import check_outputs, print_and_write
 
-    inputs = (("CONFIGURATIONS", args.configurations),)
-    if args.plot:
-        check_png_target(args.plot, "--plot", {"--out": args.out})
-        check_not_input(args.plot, inputs, "--plot")
-    if args.out:
-        check_output_file(args.out)
-        check_not_input(args.out, inputs)
+    check_outputs(args.out, args.plot, (("CONFIGURATIONS", args.configurations),))
     forecast = predict_at(args.result, args.configurations, uncertainty=args.uncertainty,
                           tracker=args.tracker, markers=args.markers,
                           joint_sigma=args.joint_sigma)
-    print(forecast.text())
-    if args.out:
-        write_csv_atomic(args.out, forecast.table_in_units())
-        print(f"wrote {args.out}")
-    if args.plot:
-        forecast.plot(args.plot)
-        print(f"wrote {args.plot}")
-    return 0
+    return print_and_write(forecast, args.out, args.plot)
