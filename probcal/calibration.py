@@ -122,6 +122,9 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         result.fit["chi2_measurements_before_scaled"] = _chi2_at_start(
             *start, result, kwargs)
     result.fit["joint_ranges"] = joint_ranges(dataset, meas.methods)
+    # the joint-reading noise the fit whitened with (SI; fit.yaml in the arm's units)
+    result.fit["joint_noise"] = {"revolute": float(dataset.sensors.joints["sigma"]),
+                                 "prismatic": float(dataset.sensors.joints["prismatic_sigma"])}
     if span_note:
         result.fit["wrench_span"] = span_note
     result.fit["seconds"]["total"] = time.perf_counter() - t0

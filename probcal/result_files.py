@@ -239,6 +239,7 @@ _FIT_MAPS = {
     "rows_per_method": dict(integer=True, minimum=0), "dof_per_method": dict(integer=True),
     "position_rms_before": dict(minimum=0), "position_rms_after": dict(minimum=0),
     "noise_scale": dict(positive=True), "seconds": dict(nan_ok=True),
+    "joint_noise": dict(minimum=0),
 }
 
 

@@ -74,6 +74,10 @@ def fit_summary(result: Result, units: Units) -> dict:
         fit[key] = {m: v / units.length_scale for m, v in fit.get(key, {}).items()}
     if fit.get("joint_ranges"):
         fit["joint_ranges"] = ranges_in_units(fit["joint_ranges"], result.arm, units)
+    if fit.get("joint_noise"):
+        noise = fit["joint_noise"]
+        fit["joint_noise"] = {"revolute": noise["revolute"] / units.angle_scale,
+                              "prismatic": noise["prismatic"] / units.length_scale}
     fit["methods"] = list(result.methods)
     fit["units"] = units.to_dict()
     if result.torque_offset is not None:

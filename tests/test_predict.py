@@ -70,7 +70,7 @@ def test_the_predicted_uncertainty_covers_the_truth(fitted):
         ranges = yaml.safe_load((result / "fit.yaml").read_text())["joint_ranges"]
         lo, hi = (np.radians([ranges[j][k] for j in arm.joint_names]) for k in (0, 1))
         q = np.random.default_rng(11).uniform(lo, hi, size=(50, arm.n))
-        f = prediction.predict_result(result, q, uncertainty="stated")
+        f = prediction.predict_result(result, q, uncertainty="stated", joint_sigma=0.0)
         assert (f.table["outside_range"] == "").all()
         e = f.table[["x", "y", "z"]].to_numpy() - _truth_positions(data, "m1", q)
         C = f.table[[f"c{i}{j}" for i in range(3) for j in range(3)]].to_numpy()
@@ -134,7 +134,18 @@ def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, c
     # a dataset's poses: its sensors.yaml joint noise, as evaluate takes it
     assert main(["predict", str(result), str(data)]) == 0
     assert "the dataset's sensors.yaml" in capsys.readouterr().out
+    # a plan: the noise the fit whitened with, fit.yaml joint_noise in the arm's units
+    fit = yaml.safe_load((result / "fit.yaml").read_text())
+    sensors = yaml.safe_load((data / "sensors.yaml").read_text())
+    assert fit["joint_noise"]["revolute"] == pytest.approx(sensors["joints"]["sigma"])
     assert main(["predict", str(result), str(plan)]) == 0
+    assert f"noise {fit['joint_noise']['revolute']:.4g} deg, the fit's (fit.yaml " \
+        "joint_noise)" in capsys.readouterr().out
+    import shutil
+    shutil.copytree(result, tmp_path / "old")            # a result of earlier versions
+    del fit["joint_noise"]
+    (tmp_path / "old" / "fit.yaml").write_text(yaml.safe_dump(fit))
+    assert main(["predict", str(tmp_path / "old"), str(plan)]) == 0
     assert "no joint-reading noise" in capsys.readouterr().out
     assert main(["predict", str(result), str(plan), "--joint-sigma", "0mrad"]) == 0
     assert "--joint-sigma 0" in capsys.readouterr().out

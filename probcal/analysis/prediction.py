@@ -531,11 +531,12 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
     covariance scaled as ``uncertainty`` says ('scaled': by the fit's s0; 'cv': s0 times
     the cross-validated factor of ``calibrate --predictive-cv``; 'stated') and each row's
     joints beyond the calibrated ranges (fit.yaml ``joint_ranges``) named.
-    ``joint_sigma``: the revolute joints' reading noise (rad), or 'fit': the one the fit
-    was made with (fit.yaml ``joint_sigma``, from ``calibrate --joint-sigma``); ``sensors``
-    (a dataset's, e.g. the one the configurations come from): its joint noise, the
-    revolute one replaced by the fit's as ``probcal evaluate`` does; without either, none
-    (a note says so). A result folder without fit.yaml is refused: neither s0, nor the
+    ``joint_sigma``: the revolute joints' reading noise (rad; 0: no joint noise at all),
+    or 'fit': the one chosen by ``calibrate --joint-sigma`` (fit.yaml ``joint_sigma``).
+    The other joints' (and the revolute ones' without a choice) come from ``sensors`` (a
+    dataset's, e.g. the one the configurations come from, as ``probcal evaluate`` takes
+    it), else from what the fit whitened with (fit.yaml ``joint_noise``), else none (a
+    result of earlier versions; a note says so). A result folder without fit.yaml is refused: neither s0, nor the
     calibrated ranges, nor the parameters estimated only in combination are known."""
     from probcal.analysis.ranges import outside_ranges, ranges_in_units
     from probcal.errors import ArgumentError
@@ -577,25 +578,29 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
         if not (np.isfinite(sigma) and sigma >= 0):
             raise ArgumentError(None, f"joint_sigma must be 'fit' or >= 0 rad, got "
                                       f"{joint_sigma!r}")
+    fitted = model.fit.get("joint_noise")          # what the fit whitened with
     if sigma == 0:                                  # asked for none: none at all
-        sigmas = np.zeros(arm.n)
-    elif sensors is not None:
-        sigmas = sensors.joint_sigmas(arm)
-        if sigma is not None:
-            sigmas = np.where(arm.revolute_mask, sigma, sigmas)
+        sigmas, source = np.zeros(arm.n), None
+    elif sensors is not None:                       # a new session's, as evaluate takes it
+        sigmas, source = sensors.joint_sigmas(arm), "the dataset's sensors.yaml"
+    elif fitted is not None:
+        sigmas = np.where(arm.revolute_mask, float(fitted["revolute"]) * arm.units.angle_scale,
+                          float(fitted["prismatic"]) * arm.units.length_scale)
+        source = "the fit's (fit.yaml joint_noise)"
     else:
-        sigmas = np.where(arm.revolute_mask, sigma or 0.0, 0.0)
+        sigmas, source = np.zeros(arm.n), None
+    if sigma:                                       # --joint-sigma or the fit's choice
+        sigmas = np.where(arm.revolute_mask, sigma, sigmas)
+        source = ("the fit's (--joint-sigma)" if joint_sigma == "fit" else "as given")
     if not np.any(sigmas > 0):
         notes.append("no joint-reading noise: " + (
-            "fit.yaml records none (calibrated without --joint-sigma) and no dataset gives "
-            "one; give --joint-sigma to add it" if sigma is None else "--joint-sigma 0"))
+            "--joint-sigma 0" if sigma == 0 else "fit.yaml records none (a result of "
+            "earlier versions) and no dataset gives one; give --joint-sigma to add it"))
     table = predict_configurations(model, q, tracker=tracker, markers=markers,
                                    variance_factor=factor, joint_sigma=sigmas, ids=ids)
     rev = sigmas[arm.revolute_mask]
     if rev.size and rev.max() > 0:
         a, unit = arm.units.angle_scale, arm.units.angle
-        source = ("the fit's (--joint-sigma)" if sigma is not None and joint_sigma == "fit"
-                  else "as given" if sigma is not None else "the dataset's sensors.yaml")
         notes.append(f"sigma includes the revolute joints' reading noise {rev.max() / a:.4g} "
                      f"{unit}, {source}" + ("" if factor == 1.0 else
                                           f" ({factor * rev.max() / a:.4g} {unit} once "

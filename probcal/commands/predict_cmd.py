@@ -34,10 +34,11 @@ def register(sub):
     p.add_argument("--joint-sigma", metavar="SIGMA|fit", default="fit",
                    help="revolute joint-reading noise to add (the arm's actual angles "
                         "scatter about its readings), e.g. 0.5mrad (a bare number is in the "
-                        "result's angle unit), 0 for none; scaled like the covariance. "
-                        "Default: the one the fit was made with (calibrate --joint-sigma), "
+                        "result's angle unit), 0 for no joint noise at all; scaled like "
+                        "the covariance. Default: the one 'calibrate --joint-sigma' chose, "
                         "else, for a dataset CONFIGURATIONS, its sensors.yaml one (as "
-                        "'probcal evaluate'), else none")
+                        "'probcal evaluate'), else what the fit whitened with (fit.yaml "
+                        "joint_noise)")
     p.add_argument("--out", help="CSV of every configuration and marker: pose, tracker, "
                                  "marker, x, y, z, the joint readings, sx, sy, sz, sigma "
                                  "(the RMS per axis), sigma_max, sigma_calibration, the "
