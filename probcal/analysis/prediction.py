@@ -525,6 +525,40 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
     return table.reset_index(drop=True)
 
 
+def _joint_noise(model, joint_sigma, sensors) -> tuple[np.ndarray, str | None]:
+    """(n,) joint-reading sigmas (SI) for :func:`predict_result` and where they come from
+    (None: there is none). ``joint_sigma`` (rad, or 'fit': fit.yaml ``joint_sigma``) sets
+    the revolute joints' (0: none at all); the rest come from ``sensors``, else fit.yaml
+    ``joint_noise``."""
+    from probcal.errors import ArgumentError
+
+    arm, fit = model.arm, model.fit
+    if isinstance(joint_sigma, str) and joint_sigma == "fit":
+        chosen = fit.get("joint_sigma")
+        sigma = None if chosen is None else float(chosen) * arm.units.angle_scale
+    else:
+        sigma = float(joint_sigma)
+        if not (np.isfinite(sigma) and sigma >= 0):
+            raise ArgumentError(None, f"joint_sigma must be 'fit' or >= 0 rad, got "
+                                      f"{joint_sigma!r}")
+        if sigma == 0:                              # asked for none: none at all
+            return np.zeros(arm.n), None
+    whitened = fit.get("joint_noise")               # what the fit whitened with
+    if sensors is not None:                         # a new session's, as evaluate takes it
+        sigmas, source = sensors.joint_sigmas(arm), "the dataset's sensors.yaml"
+    elif whitened is not None:
+        sigmas = np.where(arm.revolute_mask,
+                          float(whitened["revolute"]) * arm.units.angle_scale,
+                          float(whitened["prismatic"]) * arm.units.length_scale)
+        source = "the fit's (fit.yaml joint_noise)"
+    else:
+        sigmas, source = np.zeros(arm.n), None
+    if sigma:                                       # --joint-sigma, or the fit's choice
+        sigmas = np.where(arm.revolute_mask, sigma, sigmas)
+        source = "the fit's (--joint-sigma)" if joint_sigma == "fit" else "as given"
+    return sigmas, (source if np.any(sigmas > 0) else None)
+
+
 def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str | None = None,
                    markers=None, ids=None, joint_sigma="fit", sensors=None) -> Forecast:
     """:func:`predict_configurations` of a result folder (``probcal predict``), with the
@@ -536,8 +570,9 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
     The other joints' (and the revolute ones' without a choice) come from ``sensors`` (a
     dataset's, e.g. the one the configurations come from, as ``probcal evaluate`` takes
     it), else from what the fit whitened with (fit.yaml ``joint_noise``), else none (a
-    result of earlier versions; a note says so). A result folder without fit.yaml is refused: neither s0, nor the
-    calibrated ranges, nor the parameters estimated only in combination are known."""
+    result of earlier versions; a note says so). A result folder without fit.yaml is
+    refused: neither s0, nor the calibrated ranges, nor the parameters estimated only in
+    combination are known."""
     from probcal.analysis.ranges import outside_ranges, ranges_in_units
     from probcal.errors import ArgumentError
 
@@ -570,32 +605,12 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
         notes.append("with the result's deflection.yaml: the joints deflect under the load "
                      "at each configuration")
     arm = model.arm
-    recorded = model.fit.get("joint_sigma")
-    if isinstance(joint_sigma, str) and joint_sigma == "fit":
-        sigma = None if recorded is None else float(recorded) * arm.units.angle_scale
-    else:
-        sigma = float(joint_sigma)
-        if not (np.isfinite(sigma) and sigma >= 0):
-            raise ArgumentError(None, f"joint_sigma must be 'fit' or >= 0 rad, got "
-                                      f"{joint_sigma!r}")
-    fitted = model.fit.get("joint_noise")          # what the fit whitened with
-    if sigma == 0:                                  # asked for none: none at all
-        sigmas, source = np.zeros(arm.n), None
-    elif sensors is not None:                       # a new session's, as evaluate takes it
-        sigmas, source = sensors.joint_sigmas(arm), "the dataset's sensors.yaml"
-    elif fitted is not None:
-        sigmas = np.where(arm.revolute_mask, float(fitted["revolute"]) * arm.units.angle_scale,
-                          float(fitted["prismatic"]) * arm.units.length_scale)
-        source = "the fit's (fit.yaml joint_noise)"
-    else:
-        sigmas, source = np.zeros(arm.n), None
-    if sigma:                                       # --joint-sigma or the fit's choice
-        sigmas = np.where(arm.revolute_mask, sigma, sigmas)
-        source = ("the fit's (--joint-sigma)" if joint_sigma == "fit" else "as given")
-    if not np.any(sigmas > 0):
+    sigmas, source = _joint_noise(model, joint_sigma, sensors)
+    if source is None:
         notes.append("no joint-reading noise: " + (
-            "--joint-sigma 0" if sigma == 0 else "fit.yaml records none (a result of "
-            "earlier versions) and no dataset gives one; give --joint-sigma to add it"))
+            "--joint-sigma 0" if joint_sigma != "fit" else "fit.yaml records none (a "
+            "result of earlier versions) and no dataset gives one; give --joint-sigma to "
+            "add it"))
     table = predict_configurations(model, q, tracker=tracker, markers=markers,
                                    variance_factor=factor, joint_sigma=sigmas, ids=ids)
     rev = sigmas[arm.revolute_mask]
