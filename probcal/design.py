@@ -350,22 +350,13 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
     dataset of another arm than ``arm`` (``whose``, for the message), or without poses,
     or a reading beyond the joint limits, is a DatasetError naming the file."""
     from probcal.dataset import load
-    from probcal.model.arm import joints_differ
 
     path = Path(path)
     if not path.exists():
         raise DatasetError(path, "does not exist (give a dataset folder or a configurations "
                                  "CSV)")
     if path.is_dir():
-        ds = load(path)
-        if ds.poses is None:
-            raise DatasetError(path, "has no poses.csv to take the postures from")
-        differ = joints_differ(arm, ds.arm)
-        if differ:
-            raise DatasetError(path / "arm.yaml", f"not {whose}: {differ}")
-        first = ds.poses.drop_duplicates("pose")
-        return first[arm.joint_names].to_numpy(float), f"the poses of {path}", \
-            first["pose"].to_numpy()
+        return dataset_postures(load(path), arm, whose)
     q, ids = read_configurations_with_ids(path, arm)
     lim = arm.limits()
     bad = np.argwhere((q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9))
@@ -379,6 +370,22 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
                                  f"{lim[j, 1] / s:.6g}] {unit} (the file is read in the "
                                  f"arm's units, {arm.units.length} and {arm.units.angle})")
     return q, f"the configurations of {path}", ids
+
+
+def dataset_postures(ds: Dataset, arm: Arm, whose: str = "the result's arm"
+                     ) -> tuple[np.ndarray, str, np.ndarray]:
+    """:func:`read_postures` of a loaded dataset: its poses' readings, one row per pose."""
+    from probcal.model.arm import joints_differ
+
+    path = Path(ds.path) if ds.path is not None else Path("dataset")
+    if ds.poses is None:
+        raise DatasetError(path, "has no poses.csv to take the postures from")
+    differ = joints_differ(arm, ds.arm)
+    if differ:
+        raise DatasetError(path / "arm.yaml", f"not {whose}: {differ}")
+    first = ds.poses.drop_duplicates("pose")
+    return first[arm.joint_names].to_numpy(float), f"the poses of {path}", \
+        first["pose"].to_numpy()
 
 
 def unit_hint(q, arm: Arm, path) -> str | None:

@@ -527,10 +527,20 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
     'scaled' (each covariance times its fit's ``chi2 / dof``) or 'stated'; ``postures``:
     a dataset folder (its poses.csv) or a configurations CSV (``probcal design``'s) to
     compare the last DH frame at, else ``samples`` random postures (``seed``)."""
+    _check_uncertainty(uncertainty)
+    return _compare(_read_side(a, uncertainty), _read_side(b, uncertainty), uncertainty,
+                    postures, samples, seed)
+
+
+def _check_uncertainty(uncertainty: str) -> None:
     if uncertainty not in UNCERTAINTY:
         raise ArgumentError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, "
                                   f"got {uncertainty!r}")
-    A, B = _read_side(a, uncertainty), _read_side(b, uncertainty)
+
+
+def _compare(A: _Side, B: _Side, uncertainty: str, postures, samples: int,
+             seed: int) -> Comparison:
+    """:func:`compare_results` of two sides already read."""
     b_arm = B.path if B.path.is_file() else B.path / "arm.yaml"
     differ = joints_differ(A.arm, B.arm)
     if differ:
@@ -694,11 +704,12 @@ def compare_many(paths, *, uncertainty: str = "scaled", postures=None,
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise ArgumentError(None, f"compare needs at least two results, got {len(paths)}")
+    _check_uncertainty(uncertainty)
+    sides = [_read_side(p, uncertainty) for p in paths]       # each folder read once
     rows, units, exact, notes = [], None, [False] * len(paths), []
     for i in range(len(paths)):
         for j in range(i + 1, len(paths)):
-            c = compare_results(paths[i], paths[j], uncertainty=uncertainty,
-                                postures=postures, samples=samples, seed=seed)
+            c = _compare(sides[i], sides[j], uncertainty, postures, samples, seed)
             units = units or c.units
             exact[i], exact[j] = c.exact
             notes.extend(n for n in c.notes if n.startswith("every revolute reading")

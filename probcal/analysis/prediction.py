@@ -641,7 +641,7 @@ def predict_at(result_path, configurations, *, uncertainty: str = "scaled",
     bare number in the result's angle unit; 0 for none)."""
     from probcal.choices import parse_joint_sigma
     from probcal.dataset import load, load_arm
-    from probcal.design import read_postures, unit_hint
+    from probcal.design import dataset_postures, read_postures, unit_hint
     from probcal.errors import ArgumentError, DatasetError
 
     path = Path(result_path)
@@ -655,8 +655,11 @@ def predict_at(result_path, configurations, *, uncertainty: str = "scaled",
         if joint_sigma == "auto":
             raise ArgumentError(None, "--joint-sigma: give a value, 0 or fit (auto chooses "
                                       "one when calibrating)")
-    q, _, ids = read_postures(configurations, arm)
-    sensors = load(configurations).sensors if Path(configurations).is_dir() else None
+    if Path(configurations).is_dir():
+        ds = load(configurations)
+        (q, _, ids), sensors = dataset_postures(ds, arm), ds.sensors
+    else:
+        (q, _, ids), sensors = read_postures(configurations, arm), None
     forecast = predict_result(path, q, uncertainty=uncertainty, tracker=tracker,
                               markers=markers, ids=ids, joint_sigma=joint_sigma,
                               sensors=sensors)
