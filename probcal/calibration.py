@@ -108,15 +108,22 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
                   robust=robust, robust_k=robust_k, dh_prior_sigma=prior,
                   max_iterations=max_iterations,
                   file=None if dataset.path is None else str(dataset.path))
+    t_first = time.perf_counter()
     result = solve(meas, init, hold=hold, **kwargs)
     if reidentify and meas.methods == ["open-loop"]:
         result = _reidentify(meas, init, result, hold, kwargs)
+    first = result
+    phases = {"first_solve": time.perf_counter() - t_first}
     before = {k: result.fit[k] for k in ("chi2_measurements_before", "position_rms_before")}
     start = (meas, init)
     if meas.deflection is not None:
         meas, init, result = _deflection_at_estimate(meas, init, result, kwargs)
+        phases.update((k, v) for k, v in result.fit["seconds"].items()
+                      if k == "deflection_at_estimate")
     if reweight and len(meas.methods) > 1:
         result = _reweighted(meas, init, result, hold, kwargs)
+    if result is not first:                     # later solves: the first one's time too
+        result.fit["seconds"].update(phases)
     result.fit.update(before)                   # "before": at the start, whatever followed
     if result.fit.get("noise_scale"):           # and whitened as 'after' is, to compare
         result.fit["chi2_measurements_before_scaled"] = _chi2_at_start(

@@ -87,7 +87,7 @@ class Evaluation:
             lines.append(f"predicted uncertainty ({self.uncertainty_label()}), {c['n']} "
                          f"positions:")
             lines.append("  within 1 / 2 / 3 sigma (3-D): " + " / ".join(
-                f"{100 * m[k]:.0f} %" for k in (1, 2, 3)) + "   (honest: " + " / ".join(
+                f"{100 * m[k]:.0f} %" for k in (1, 2, 3)) + "   (right covariance: " + " / ".join(
                 f"{100 * t[k]:.1f} %" for k in (1, 2, 3)) + ")")
             lines.append("  per axis within 1 sigma: " + ", ".join(
                 f"{a} {100 * c['per_axis'][a][1]:.0f} %" for a in "xyz"))

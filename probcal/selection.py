@@ -75,7 +75,7 @@ from probcal.dataset import Dataset
 from probcal.errors import CalibrationError, ProbcalError
 from probcal.model.arm import joints_differ
 from probcal.solve import Result
-from probcal.units import Units
+from probcal.units import ANGLE_TO_SI, Units
 
 RUNGS = ("frames", "offsets", "flange", "full", "prior")
 MODELS = ("auto",) + RUNGS
@@ -560,7 +560,7 @@ def predictive_line(info: dict) -> str:
     within = " / ".join(f"{100 * v:.0f} %" for v in info["within_1_2_3_sigma"])
     return (f"  predictive variance ({info['folds']}-fold cross-validation, "
             f"{info['positions']} positions): factor {info['factor']:.3g} on the scaled "
-            f"covariance (before it, {within} within 1 / 2 / 3 sigma; honest 68 / 95 / 99.7 %)")
+            f"covariance (before it, {within} within 1 / 2 / 3 sigma; a right covariance gives 68 / 95 / 99.7 %)")
 
 
 def model_line(result: Result, units: Units) -> str:
@@ -644,11 +644,13 @@ def joint_sigma_text(info: dict) -> str:
             "cross-validation" else "validation")
     with_ = f", deflecting {', '.join(info['deflection'])}" if info.get("deflection") else ""
     lines = [f"joint-reading sigma: {what}, model {info['rung']}{with_}",
-             f"  {'joint sigma':>14}  {'RMSE':>10}"]
+             f"  {'joint sigma':>25}  {'RMSE':>10}"]
+    to_mrad = 1e3 * ANGLE_TO_SI[info["angle_unit"]]
     for r in info["candidates"]:
         tag = " (stated)" if r["stated"] else ""
         mark = "  <- chosen" if r["chosen"] else ""
-        lines.append(f"  {r['joint_sigma']:>10.4g} {info['angle_unit']:<3}  "
+        mrad = f"{r['joint_sigma'] * to_mrad:.3g} mrad"
+        lines.append(f"  {r['joint_sigma']:>10.4g} {info['angle_unit']:<3} {mrad:>11}  "
                      f"{_length(r['score_rmse'], info['length_unit'], 7)} "
                      f"{info['length_unit']}{tag}{mark}")
     return "\n".join(lines)

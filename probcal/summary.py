@@ -117,9 +117,11 @@ def summary_text(result: Result, units: Units | None = None) -> str:
                      f"(p = {fit['p_value']:.3g}): {verdict}")
     secs = fit["seconds"]
     phases = f"optimize {secs['optimize']:.2f} s, covariance {secs['covariance']:.2f} s"
-    if "reweighting" in secs:
-        phases = (f"{fit.get('reweight_rounds')} reweighting rounds "
-                  f"{secs['reweighting']:.2f} s; the last: " + phases)
+    later = [f"{label} {secs[key]:.2f} s" for key, label in (
+        ("first_solve", "first solve"), ("deflection_at_estimate", "again at the estimate"),
+        ("reweighting", f"{fit.get('reweight_rounds')} reweighting rounds")) if key in secs]
+    if later:
+        phases = "; ".join(later) + "; the last solve: " + phases
     if iteration_caveat(fit):
         lines.append(f"  WARNING: {iteration_caveat(fit)}")
     n_it = int(fit["iterations"])

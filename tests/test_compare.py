@@ -243,6 +243,8 @@ def test_cli_prints_writes_the_table_and_refuses_bad_input(results, tmp_path, ca
         assert "\n" not in err and "Traceback" not in err
         return err
 
+    assert err_of_missing_b(a, capsys) == "probcal compare: error: the following arguments " \
+        "are required: B (see probcal compare --help)"
     other = tmp_path / "puma"
     ds = simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 0, poses=30)
     write_result(calibrate(ds), other)
@@ -260,6 +262,15 @@ def test_cli_prints_writes_the_table_and_refuses_bad_input(results, tmp_path, ca
     for f in ("arm.yaml", "parameters.csv", "frames.yaml", "fit.yaml"):
         (results["root"] / "nocov" / f).write_bytes((results["A"] / f).read_bytes())
     assert "covariance.csv" in error(a, str(results["root"] / "nocov"))
+
+
+def err_of_missing_b(a, capsys) -> str:
+    """probcal compare A alone: B is required, C (more results) is not."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        main(["compare", a])
+    assert stop.value.code == 2
+    return capsys.readouterr().err.strip()
 
 
 def test_one_configuration_ranges_and_too_few_postures(results, tmp_path):

@@ -139,8 +139,8 @@ def test_cli_prints_flags_extrapolation_and_writes_the_table(fitted, tmp_path, c
     sensors = yaml.safe_load((data / "sensors.yaml").read_text())
     assert fit["joint_noise"]["revolute"] == pytest.approx(sensors["joints"]["sigma"])
     assert main(["predict", str(result), str(plan)]) == 0
-    assert f"noise {fit['joint_noise']['revolute']:.4g} deg, the fit's (fit.yaml " \
-        "joint_noise)" in capsys.readouterr().out
+    assert f"noise {fit['joint_noise']['revolute']:.4g} deg, the fit's, from fit.yaml " \
+        "joint_noise" in capsys.readouterr().out
     import shutil
     shutil.copytree(result, tmp_path / "old")            # a result of earlier versions
     del fit["joint_noise"]
@@ -192,6 +192,9 @@ def test_bad_input_is_one_line(fitted, tmp_path, capsys):
     other = tmp_path / "puma"
     write(simulate(builtin_arm("puma560"), ["open-loop"], "ideal", 0, poses=10), other)
     assert "not the result's arm" in error(str(result), str(other))
+    jmm = tmp_path / "jmm"                    # no tracker to predict in: nothing to name
+    write_result(calibrate(simulate(builtin_arm("sarcos5"), ["jmm"], "ideal", 0)), jmm)
+    assert "no tracker or marker frames" in error(str(jmm), str(plan))
 
 
 def test_a_plan_with_empty_lines_and_repeated_ids(fitted, tmp_path, capsys):

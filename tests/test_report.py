@@ -209,7 +209,7 @@ def test_cli_report_with_dataset(sarcos, tmp_path, capsys):
     assert 'id="truth"' in html
 
 
-def test_cli_report_without_dataset(sarcos, tmp_path):
+def test_cli_report_without_dataset(sarcos, tmp_path, capsys):
     D, R = sarcos
     out = tmp_path / "report.html"
     assert main(["report", str(R), "--out", str(out), "--quiet"]) == 0
@@ -218,6 +218,10 @@ def test_cli_report_without_dataset(sarcos, tmp_path):
     assert "truth_errors" not in imgs and "position_errors" not in imgs
     assert {"residual_histograms", "correlation", "chi_square"} <= set(imgs)
     assert "--dataset" in html and 'id="truth"' not in html
+    import shutil
+    shutil.copytree(R, tmp_path / "R")          # a report inside: said, not refused
+    assert main(["report", str(tmp_path / "R"), "--out", str(tmp_path / "R" / "r.html")]) == 0
+    assert "inside the result folder" in capsys.readouterr().err
 
 
 def test_singular_values_when_fit_yaml_has_them(sarcos, tmp_path):

@@ -291,7 +291,7 @@ def plot_coverage(tables: dict, path, title: str = "") -> Path:
     a1.set_ylabel("actual error norm (mm)")
     a1.set_title("dashed: 68 / 95 / 99.7 % radius (isotropic C)", fontsize=9)
     r = np.linspace(0, max(6.0, a2.get_xlim()[1]), 200)
-    a2.plot(r, stats.chi.cdf(r, 3), color="k", lw=1.5, label="chi(3) (honest)")
+    a2.plot(r, stats.chi.cdf(r, 3), color="k", lw=1.5, label="chi(3): a right covariance")
     a2.set_xlabel("Mahalanobis distance sqrt(e^T C^-1 e)")
     a2.set_ylabel("share of held-out errors")
     a2.legend(fontsize=8)
@@ -419,6 +419,8 @@ class Forecast:
             if out.any():
                 ax.plot(x[out], 1e3 * g["sigma"].to_numpy()[out], "x", color="tab:red", ms=7,
                         label="beyond the calibrated ranges" if k == 0 else None)
+        from matplotlib.ticker import MaxNLocator
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("configuration (in the order given)")
         ax.set_ylabel("predicted 1-sigma, sqrt(trace C / 3) (mm)")
         ax.set_ylim(bottom=0)
@@ -445,14 +447,14 @@ class Forecast:
                  f"positions in the tracker's frame and their 1-sigma (sqrt(trace / 3)), "
                  f"the covariance {label}"]
         head = f"  {'tracker / marker':<24} {'n':>5} {'median sigma':>14} {'max sigma':>12} " \
-               f"{'max principal':>14} {'calibration part':>17}"
+               f"{'max principal':>14} {'median calib. part':>19}"
         lines.append(head)
 
         def rows(g, name):
             return (f"  {name:<24} {len(g):>5} {f'{g.sigma.median() / s:.4g} {lu}':>14} "
                     f"{f'{g.sigma.max() / s:.4g} {lu}':>12} "
                     f"{f'{g.sigma_max.max() / s:.4g} {lu}':>14} "
-                    f"{f'{g.sigma_calibration.median() / s:.4g} {lu}':>17}")
+                    f"{f'{g.sigma_calibration.median() / s:.4g} {lu}':>19}")
         for (tr, mk), g in t.groupby(["tracker", "marker"], sort=False):
             lines.append(rows(g, f"{tr} / {mk}"))
         if "outside_range" in t:
@@ -487,6 +489,10 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
     if len(ids) != len(q):
         raise ValueError(f"{len(ids)} ids for {len(q)} configurations")
     where = getattr(result, "frames_file", None)
+    if not result.trackers or not result.markers:
+        raise CalibrationError(where, "the result has no tracker or marker frames (it was "
+                                      "calibrated without open-loop poses): predict needs a "
+                                      "result with poses.csv's tracker and markers")
     if tracker is None:
         if len(result.trackers) != 1:
             raise CalibrationError(where, f"the result has trackers "
@@ -550,12 +556,12 @@ def _joint_noise(model, joint_sigma, sensors) -> tuple[np.ndarray, str | None]:
         sigmas = np.where(arm.revolute_mask,
                           float(whitened["revolute"]) * arm.units.angle_scale,
                           float(whitened["prismatic"]) * arm.units.length_scale)
-        source = "the fit's (fit.yaml joint_noise)"
+        source = "the fit's, from fit.yaml joint_noise"
     else:
         sigmas, source = np.zeros(arm.n), None
     if sigma:                                       # --joint-sigma, or the fit's choice
         sigmas = np.where(arm.revolute_mask, sigma, sigmas)
-        source = "the fit's (--joint-sigma)" if joint_sigma == "fit" else "as given"
+        source = "the fit's, from its --joint-sigma" if joint_sigma == "fit" else "as given"
     return sigmas, (source if np.any(sigmas > 0) else None)
 
 

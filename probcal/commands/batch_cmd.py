@@ -106,7 +106,8 @@ def register(sub) -> None:
                    help="a built-in arm (see 'probcal arms') or an arm.yaml path")
     s.add_argument("--methods", default="open-loop", metavar="LIST",
                    help="comma-separated, any of open-loop, cpa, jmm (default: open-loop)")
-    s.add_argument("--profile", default="ideal", choices=tuple(PROFILES))
+    s.add_argument("--profile", default="ideal", choices=tuple(PROFILES),
+                   help="devices and noise, as 'probcal simulate --profile' (default: ideal)")
     s.add_argument("--seeds", default="0:100", metavar="A:B",
                    help="seeds A..B-1 (or A:B:STEP, or a,b,c); default 0:100")
     s.add_argument("--poses", type=_positive, metavar="N",

@@ -26,7 +26,7 @@ def register(sub):
                                           "or an arm.yaml")
     p.add_argument("b", metavar="B", help="another result folder (or arm.yaml) of the same "
                                           "arm")
-    p.add_argument("more", metavar="C", nargs="*",
+    p.add_argument("more", metavar="C", nargs="*", default=[],
                    help="more results: then every pair is compared, and a table of the "
                         "pairs' tests and aligned gaps is printed with the matrix of "
                         "p-values (--out: a row per pair; --plot: the matrix)")

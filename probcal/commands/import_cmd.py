@@ -15,7 +15,8 @@ def register(subparsers) -> None:
         description="Import a wide CSV (one row per static pose, one column per joint, one "
                     "column group per tracked point, as in FIGAROH) as poses.csv with one "
                     "row per pose and marker.")
-    p.add_argument("csv", metavar="CSV")
+    p.add_argument("csv", metavar="CSV", help="the tracker's wide CSV: a row per pose, "
+                   "x<k>,y<k>,z<k> per marker point and a column per joint")
     p.add_argument("--arm", required=True, metavar="ARM",
                    help="nominal arm: an arm.yaml or a built-in arm name (copied in)")
     p.add_argument("--out", required=True, metavar="DATASET", help="dataset folder to write")

@@ -34,10 +34,12 @@ def register(subparsers) -> None:
     p.add_argument("--frames-out", metavar="FRAMES.yaml",
                    help="also write nominal frames: the tracker frame taken as the BASE "
                         "link and each marker at the TIP link's origin (or --marker-xyz)")
-    p.add_argument("--tracker", help="tracker name in --frames-out "
-                   "(default: poses, the default tracker name of poses.csv)")
+    p.add_argument("--tracker", help="tracker name in --frames-out (default: 'poses', "
+                   "the name a poses.csv without a tracker column gives its tracker)")
     p.add_argument("--markers", nargs="+", metavar="NAME",
-                   help="marker names in --frames-out (default: poses)")
+                   help="marker names in --frames-out (default: 'poses', likewise; for a "
+                        "tracker CSV of several points, the names 'probcal import wide' "
+                        "gives them: p1 p2 ...)")
     p.add_argument("--marker-xyz", nargs=3, type=float, metavar=("X", "Y", "Z"),
                    help="nominal marker position in the TIP link, in the --units length")
     p.add_argument("--marker-orientation", action="store_true",
@@ -197,6 +199,9 @@ def run(args) -> int:
         print(f"wrote {args.frames_out}: tracker {tracker!r} = {base} frame, "
               f"markers {', '.join(markers)} at the {args.tip} "
               f"{'origin' if marker_xyz is None else 'point --marker-xyz'}")
+        if not args.markers:
+            print("note: the marker is named 'poses'; 'probcal import wide' names a CSV's "
+                  "points p1, p2, ...: give those as --markers to start them here")
     return 0
 
 
@@ -242,6 +247,12 @@ def run_to_urdf(args) -> int:
     print(f"the chain's mounting on {base} (a tracker cannot see it; chosen nearest the "
           f"nominal): moved {np.linalg.norm(gauge[:3, 3]) / L:.4g} {units.length}, turned "
           f"{np.linalg.norm(so3_log(gauge[:3, :3])) / A:.4g} {units.angle}")
+    if np.linalg.norm(so3_log(gauge[:3, :3])) > np.radians(5):
+        first = next((j.name for j in chain.moving_joints if j.type != "prismatic"), None)
+        print(f"note: a large turn of the mounting is the tracker frame and the first "
+              f"revolute joint's offset trading (the tracker sees only their sum): the "
+              f"export gives it to the mounting, so {first}'s zero stays where the URDF has "
+              f"it (docs/real-robot.md)")
     tip_move = invert_transform(chain.tip2last) @ cal.tip2last     # the tip link on frame n
     print(f"the {args.tip} link on the last DH frame: moved "
           f"{np.linalg.norm(tip_move[:3, 3]) / L:.4g} {units.length}, turned "

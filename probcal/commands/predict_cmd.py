@@ -35,7 +35,8 @@ def register(sub):
                    help="revolute joint-reading noise to add (the arm's actual angles "
                         "scatter about its readings), e.g. 0.5mrad (a bare number is in the "
                         "result's angle unit), 0 for no joint noise at all; scaled like "
-                        "the covariance. Default: the one 'calibrate --joint-sigma' chose, "
+                        "the covariance. Default ('fit'): the one 'calibrate --joint-sigma' "
+                        "chose, "
                         "else, for a dataset CONFIGURATIONS, its sensors.yaml one (as "
                         "'probcal evaluate'), else what the fit whitened with (fit.yaml "
                         "joint_noise)")

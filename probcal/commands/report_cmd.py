@@ -43,4 +43,14 @@ def run(args) -> int:
               f"{', '.join(files.figures)}) in {time.perf_counter() - t0:.1f} s")
         if files.pngs:
             print(f"wrote {len(files.pngs)} PNG files to {args.png}")
+        inside = [str(f) for f in (args.out, args.png) if f and _inside(f, args.result)]
+        if inside:
+            print(f"note: {' and '.join(inside)} inside the result folder {args.result}: a "
+                  f"later 'probcal calibrate --out {args.result}' refuses to replace it "
+                  f"(keep reports beside it)", file=sys.stderr)
     return 0
+
+
+def _inside(path, folder) -> bool:
+    from pathlib import Path
+    return Path(folder).resolve() in Path(path).resolve().parents

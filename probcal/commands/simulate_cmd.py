@@ -59,8 +59,8 @@ def register(subparsers) -> None:
     g.add_argument("--cpa-points", type=positive_int, default=None, metavar="N",
                    help="CPA: points per joint sweep over 80%% of its range (default: 30)")
     g.add_argument("--jmm-repeats", type=positive_int, default=None, metavar="N",
-                   help="JMM: repeats of the +/- torque trials of each joint (default: 1; "
-                        "the profile's, 25 for sarcos1993)")
+                   help="JMM: repeats of the +/- torque trials of each joint (default: the "
+                        "profile's, 1; 25 for sarcos1993)")
     g.add_argument("--jmm-torque", type=float, default=None, metavar="NM",
                    help="JMM: trial torque per revolute joint, N m (default: 10, the "
                         "profile's, 30 for sarcos1993; prismatic joints get 50 N)")
