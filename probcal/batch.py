@@ -110,6 +110,9 @@ class SummaryLog:
         self._file = None
 
     def open(self) -> dict[str, dict]:
+        if self.path.exists() and not self.path.is_file():
+            raise ProbcalError(self.path, "is not a file (a batch's summary is a CSV file); "
+                                          "use another --out")
         if not self.path.exists() or self.path.stat().st_size == 0:
             return {}
         data = self.path.read_bytes()
@@ -623,8 +626,11 @@ def _check_settings(out: Path, kind: str, settings: dict) -> dict | None:
         old = read_yaml(file)
         if old != new:
             diff = []
-            if not isinstance(old, dict) or old.get("kind") != kind:
-                diff = [f"it holds a batch {old.get('kind') if isinstance(old, dict) else '?'} run"]
+            if not isinstance(old, dict):
+                raise ProbcalError(file, "is not a batch's settings (a mapping with kind and "
+                                         "settings); use another --out")
+            if old.get("kind") != kind:
+                diff = [f"it holds a batch {old.get('kind')} run"]
             else:
                 o, n = old.get("settings") or {}, new["settings"]
                 diff = [f"{k} was {_setting_text(o.get(k))}, now {_setting_text(n.get(k))}"
@@ -792,6 +798,9 @@ def batch_calibrate(datasets: Sequence[str | Path], out: str | Path, *, methods=
     if missing:                      # a typo: refused before the folder or Dask is touched
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
         raise ProbcalError(missing[0], f"dataset folder does not exist{more}")
+    files = [p for p in names.values() if not p.is_dir()]
+    if files:
+        raise ProbcalError(files[0], "is a file, not a dataset folder")
     from probcal.graph import METHODS, method_names
     methods = (method_names(methods) or None) if methods else None
     unknown = [m for m in methods or [] if m not in METHODS]
@@ -838,7 +847,7 @@ def parse_seeds(text: str) -> list[int]:
                 raise ValueError
             seeds = list(range(*parts))
         else:
-            seeds = [int(p) for p in text.split(",") if p.strip()]
+            seeds = [int(p) for p in text.split(",")]           # an empty item: an error
     except ValueError:
         raise ProbcalError(None, f"seeds must be A:B, A:B:STEP or a comma-separated list of "
                                  f"integers, got {text!r}") from None

@@ -69,7 +69,9 @@ def main(argv=None) -> int:
                                                         else argv)))
     restore = _terminate_as_interrupt()
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()                  # a full disk shows here, not at exit
+        return code
     except Terminated:
         print("probcal: terminated", file=sys.stderr)
         return 143
@@ -87,6 +89,15 @@ def main(argv=None) -> int:
         import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as e:                    # e.g. the standard output on a full disk
+        import os
+        what = f"{e.filename}" if e.filename else "cannot write the standard output"
+        print(f"probcal: error: {what}: {e.strerror or e}", file=sys.stderr)
+        try:                                # drop what could not be written
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except OSError:
+            pass
+        return 2
     finally:
         restore()
 

@@ -195,6 +195,8 @@ def read_yaml(file: str | Path) -> Any:
         raise DatasetError(file, f"{kind}{where}: {e.problem or e.context}") from None
     except yaml.YAMLError as e:
         raise DatasetError(file, f"YAML syntax error: {e}") from None
+    except RecursionError:
+        raise DatasetError(file, "YAML nested too deeply to read") from None
     if data is None:
         raise DatasetError(file, "file is empty")
     return data
@@ -256,12 +258,30 @@ def write_csv_atomic(path: str | Path, df: pd.DataFrame, index: bool = False) ->
     write_text_atomic(Path(path), _csv_text(df, index=index))
 
 
+def present(path: str | Path) -> bool:
+    """Whether an optional file is there: False when nothing is, True for a file, and a
+    DatasetError for anything else (a folder of that name is not the file left out)."""
+    path = Path(path)
+    if not path.exists():
+        return False
+    if not path.is_file():
+        raise DatasetError(path, "is not a file")
+    return True
+
+
 def check_replaceable(path: str | Path, marker: str = "arm.yaml", foreign: tuple = (),
                       own: tuple | None = None) -> None:
     """Raise DatasetError unless :func:`atomic_folder` may write ``path`` (its rules)."""
     path = Path(path)
+    if path.is_symlink():
+        raise DatasetError(path, f"is a symbolic link (to {path.resolve()}); give the folder "
+                                 f"itself, or a new name")
     if path.exists() and not path.is_dir():
         raise DatasetError(path, "exists and is not a folder")
+    owner = path.absolute().parent
+    if path.name == "truth" and any((owner / f"{k}.csv").is_file() for k in MEASUREMENT_FILES):
+        raise DatasetError(path, f"is the truth/ folder of the dataset {owner}; write "
+                                 f"elsewhere")
     parent = next((p for p in path.resolve().parents if p.exists()), None)
     if parent is not None and not parent.is_dir():
         raise DatasetError(path, f"cannot create the folder: {parent} is a file, not a folder")
@@ -540,6 +560,10 @@ SENSOR_KEYS = {  # section -> key -> unit kind
     "wrenches": {"torque_sigma": "none", "force_sigma": "none", "moment_sigma": "none"},
     "joints": {"sigma": "angle", "prismatic_sigma": "length"},
 }
+#: SI bounds of a plausible sigma per unit kind (beyond them the whitening over- or
+#: underflows, and the value is almost surely in a wrong unit): m, rad, N or N m
+SIGMA_BOUNDS = {"length": (1e-12, 100.0), "angle": (1e-12, np.pi),
+                "none": (1e-12, 1e6)}
 _DEFAULT_SIGMAS = {
     "poses": {"position_sigma": 5e-5, "orientation_sigma": np.deg2rad(0.01)},
     "circles": {"position_sigma": 5e-5, "orientation_sigma": np.deg2rad(0.01)},
@@ -583,7 +607,15 @@ class Sensors:
                 v = _number(value, file, f"{section}.{key}")
                 if v <= 0.0:
                     raise DatasetError(file, f"{section}.{key} must be positive, got {v!r}")
-                getattr(out, section)[key] = v * units.scale(keys[key])
+                si, (low, high) = v * units.scale(keys[key]), SIGMA_BOUNDS[keys[key]]
+                if not low <= si <= high:
+                    unit = {"length": units.length, "angle": units.angle,
+                            "none": "N or N m"}[keys[key]]
+                    raise DatasetError(file, f"{section}.{key} = {v:g} is not a plausible "
+                                             f"sigma ({low / units.scale(keys[key]):g} to "
+                                             f"{high / units.scale(keys[key]):g} {unit}): a "
+                                             f"wrong unit?")
+                getattr(out, section)[key] = si
         return out
 
     def to_dict(self, units: Units) -> dict:
@@ -1055,17 +1087,21 @@ def load(path: str | Path) -> Dataset:
         frames.ft_sensor = np.eye(4)
 
     truth_arm = truth_frames = None
-    if (root / "truth" / "arm.yaml").exists():
+    truth = root / "truth"
+    if truth.exists() and not truth.is_dir():
+        raise DatasetError(truth, "is not a folder (a dataset's truth/ holds the true "
+                                  "arm.yaml and frames.yaml of a simulation)")
+    if present(root / "truth" / "arm.yaml"):
         truth_file = root / "truth" / "arm.yaml"
         truth_arm = load_arm(truth_file, units)
         differ = joints_differ(arm, truth_arm)
         if differ:
             raise DatasetError(truth_file, f"does not match arm.yaml: {differ}")
-    if (root / "truth" / "frames.yaml").exists():
+    if present(root / "truth" / "frames.yaml"):
         f = root / "truth" / "frames.yaml"
         truth_frames = Frames.from_dict(read_yaml(f), units, f)
     truth_deflection = None
-    if (root / "truth" / "deflection.yaml").exists():
+    if present(root / "truth" / "deflection.yaml"):
         from probcal.model.deflection import from_dict as deflection_from_dict
         f = root / "truth" / "deflection.yaml"
         truth_deflection = deflection_from_dict(read_yaml(f), arm, f)

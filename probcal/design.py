@@ -85,7 +85,7 @@ def _full_rank(M: np.ndarray, rel: float = 1e-10) -> bool:
 
 def select_poses(blocks: np.ndarray, K: int, index: str = "O1", method: str = "greedy", *,
                  ridge: float = 1e-8, tol: float = 1e-9, max_swaps: int = 500,
-                 file=None) -> np.ndarray:
+                 file=None, names=None) -> np.ndarray:
     """Indices (K,) into the candidates whose scaled Jacobian blocks are ``blocks`` (N, k, L).
 
     See the module docstring for ``greedy`` and ``exchange``. Raises ProbcalError (naming
@@ -98,11 +98,7 @@ def select_poses(blocks: np.ndarray, K: int, index: str = "O1", method: str = "g
         raise ProbcalError(file, f"unknown selection method {method!r} (use {', '.join(METHODS)})")
     blocks = np.asarray(blocks, dtype=float)
     N, k, L = blocks.shape
-    need = -(-L // k)
-    if not need <= K <= N:
-        raise ProbcalError(file, f"cannot choose {K} poses from {N} candidates: at least "
-                                 f"{need} poses are needed to determine {L} parameters "
-                                 f"({k} rows per pose), and at most {N} exist")
+    check_pose_count(K, N, k, L, file)
     info = np.einsum("nkl,nkm->nlm", blocks, blocks)                      # (N, L, L)
     M = np.zeros((L, L))
     ridge_I = ridge * np.eye(L)
@@ -119,11 +115,29 @@ def select_poses(blocks: np.ndarray, K: int, index: str = "O1", method: str = "g
         free[c] = False
         M += info[c]
     if not _full_rank(M):
-        raise ProbcalError(file, f"no {K} of the {N} candidates determine all {L} parameters; "
-                                 f"use more candidates or poses")
+        lam, V = np.linalg.eigh(M)
+        weakest = "" if names is None else (
+            f": the weakest direction (relative eigenvalue {lam[0] / lam[-1]:.2g}) is mostly "
+            f"{' and '.join(np.asarray(names)[np.argsort(-np.abs(V[:, 0]))[:2]])}, which no "
+            f"pose of this arm may determine well (a nearly singular geometry)")
+        raise ProbcalError(file, f"no {K} of the {N} candidates determine all {L} "
+                                 f"parameters{weakest}; more candidates or poses may help")
     if method == "exchange":
         chosen = _exchange(blocks, info, chosen, index, ridge_I, tol, max_swaps)
     return np.array(chosen, dtype=int)
+
+
+def check_pose_count(K: int, N: int, rows: int, params: int, file=None) -> None:
+    """ProbcalError unless ``K`` poses of ``rows`` rows each can determine ``params``
+    parameters and ``N`` candidates hold ``K`` poses."""
+    need = -(-params // rows)
+    if K < need:
+        raise ProbcalError(file, f"{K} pose{'s' * (K != 1)} cannot determine {params} "
+                                 f"parameters ({rows} rows per pose): choose at least {need} "
+                                 f"(--poses)")
+    if K > N:
+        raise ProbcalError(file, f"cannot choose {K} poses from {N} candidates: give at "
+                                 f"least {K} candidates")
 
 
 def _objective(index: str, M: np.ndarray, ridge_I: np.ndarray, m: int) -> float:
@@ -230,7 +244,7 @@ def design_poses(arm: Arm, K: int, candidates, *, index: str = "O1", method: str
     candidates = np.atleast_2d(np.asarray(candidates, dtype=float))
     J = pose_jacobians(arm, candidates, marker2last, sensors=sensors, orientation=orientation)
     scale = J.column_scale()
-    chosen = select_poses(J.blocks / scale, K, index, method, file=file)
+    chosen = select_poses(J.blocks / scale, K, index, method, file=file, names=J.names)
     M = marker_transform(marker2last, arm)
     return Design(arm=arm, q=candidates[chosen].copy(), chosen=chosen, candidates=candidates,
                   index=index, method=method, jacobians=J, scale=scale, marker2last=M,
@@ -249,6 +263,9 @@ def memory_needed(arm: Arm, count: int, K: int, *, index: str = "O1",
     if n >= count:
         return 0                                      # as cheap as the pilot itself
     q = candidate_configurations(arm, n, np.random.default_rng(0))
+    pilot_blocks = pose_jacobians(arm, q, marker2last, sensors=sensors,
+                                  orientation=orientation).blocks
+    check_pose_count(K, count, *pilot_blocks.shape[1:])      # K itself, not the pilot's
     started = not tracemalloc.is_tracing()
     if started:
         tracemalloc.start()
@@ -342,13 +359,19 @@ def read_configurations_with_ids(path, arm: Arm) -> tuple[np.ndarray, np.ndarray
     return q * joint_scales(arm), ids
 
 
+#: a configurations CSV's reading may pass a joint limit by this share of its range
+LIMIT_SLACK = 0.05
+
+
 def read_postures(path, arm: Arm, whose: str = "the result's arm"
                   ) -> tuple[np.ndarray, str, np.ndarray]:
     """Joint readings (K, n, SI) from a dataset folder (its poses.csv, one row per pose)
     or a configurations CSV (:func:`read_configurations`), a few words on the source, and
     an id per configuration (the dataset's pose ids; the CSV's row order from 0). A
     dataset of another arm than ``arm`` (``whose``, for the message), or without poses,
-    or a reading beyond the joint limits, is a DatasetError naming the file."""
+    or a CSV reading beyond the joint limits by more than :data:`LIMIT_SLACK` of the
+    joint's range (a wrong unit, most likely; real readings pass a limit by a little, as
+    a dataset's may), is a DatasetError naming the file."""
     from probcal.dataset import load
 
     path = Path(path)
@@ -359,7 +382,8 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
         return dataset_postures(load(path), arm, whose)
     q, ids = read_configurations_with_ids(path, arm)
     lim = arm.limits()
-    bad = np.argwhere((q < lim[:, 0] - 1e-9) | (q > lim[:, 1] + 1e-9))
+    slack = LIMIT_SLACK * (lim[:, 1] - lim[:, 0])
+    bad = np.argwhere((q < lim[:, 0] - slack) | (q > lim[:, 1] + slack))
     if len(bad):
         k, j = bad[0]
         joint = arm.joints[j]
@@ -388,15 +412,17 @@ def dataset_postures(ds: Dataset, arm: Arm, whose: str = "the result's arm"
         first["pose"].to_numpy()
 
 
-def unit_hint(q, arm: Arm, path) -> str | None:
-    """A note when a configurations file read in degrees looks like radians (every
-    revolute reading within +-pi degrees), else None."""
+def unit_hint(q, arm: Arm, path, read_in: str = "the arm's unit",
+              angle_unit: str | None = None, fix: str = "convert it") -> str | None:
+    """A note when a file of joint readings ``q`` (SI) read in degrees (``angle_unit``,
+    default the arm's; ``read_in`` says where that unit comes from) looks like radians:
+    every revolute reading within +-pi degrees. Else None."""
     rev = np.asarray(q)[:, arm.revolute_mask]
-    if arm.units.angle != "deg" or rev.size == 0 or len(rev) < 2 or \
+    if (angle_unit or arm.units.angle) != "deg" or rev.size == 0 or len(rev) < 2 or \
             np.abs(rev).max() > np.radians(np.pi) or np.abs(rev).max() == 0:
         return None
     return (f"every revolute reading of {path} lies within +-3.14 deg, in which it is read "
-            f"(the arm's unit): if the file is in rad, convert it")
+            f"({read_in}): if the file is in rad, {fix}")
 
 
 # --- measuring chosen configurations with a simulated truth ------------------------------

@@ -220,7 +220,8 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
 
     def numeric(col) -> np.ndarray:
         values = pd.to_numeric(raw[col], errors="coerce").to_numpy(dtype=float)
-        bad = np.isnan(values) & raw[col].notna().to_numpy()
+        written_nan = raw[col].astype(str).str.strip().str.lower().eq("nan").to_numpy()
+        bad = np.isnan(values) & raw[col].notna().to_numpy() & ~written_nan   # 'nan': missing
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
             raise DatasetError(path, f"{line(row)}, column {col!r}: {raw[col].iloc[row]!r} "

@@ -181,9 +181,27 @@ def read_covariance(file: Path, parameters: pd.DataFrame, combined=()) -> pd.Dat
         i, j = np.unravel_index(int(np.argmax(asym - bound)), C.shape)
         raise DatasetError(file, f"not symmetric: {rows[i]}, {cols[j]} is {C[i, j]:.6g} but "
                                  f"{rows[j]}, {cols[i]} is {C[j, i]:.6g}")
+    _check_positive_semidefinite(C, rows, file)
     out = pd.DataFrame(C, index=pd.Index(rows, dtype=str), columns=pd.Index(cols, dtype=str))
     out.index.name = df.index.name or None          # the header's empty first cell
     return out
+
+
+def _check_positive_semidefinite(C: np.ndarray, names, file) -> None:
+    """A covariance has no negative variance in any direction: the correlation matrix's
+    smallest eigenvalue may fall below 0 by round-off only (a covariance edited by hand
+    or cut to few digits may not)."""
+    d = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    live = d > 0
+    if live.sum() < 2:
+        return
+    R = C[np.ix_(live, live)] / np.outer(d[live], d[live])
+    w, V = np.linalg.eigh(0.5 * (R + R.T))
+    if w[0] < -1e-6:
+        worst = np.asarray(names)[live][np.argsort(-np.abs(V[:, 0]))[:2]]
+        raise DatasetError(file, f"not a covariance: it gives a negative variance (the "
+                                 f"correlation matrix's smallest eigenvalue is {w[0]:.3g}), "
+                                 f"mostly along {' and '.join(worst)}")
 
 
 def read_residuals(file: Path) -> pd.DataFrame:

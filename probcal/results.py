@@ -29,7 +29,7 @@ import pandas as pd
 from probcal import result_files as rf
 from probcal.analysis.ranges import ranges_in_units
 from probcal.dataset import (NOT_A_RESULT, RESULT_OWN, Frames, atomic_folder, load_arm,
-                             read_yaml, write_csv_atomic, write_yaml_atomic)
+                             present, read_yaml, write_csv_atomic, write_yaml_atomic)
 from probcal.errors import DatasetError
 from probcal.model.deflection import from_dict as deflection_from_dict
 from probcal.model.deflection import to_dict as deflection_dict
@@ -207,20 +207,24 @@ def load_result(path: str | Path, *, frames_required: bool = True,
     arm = load_arm(path / "arm.yaml")
     out = {"arm": arm, "path": path}
     deflection = None
-    if (path / DEFLECTION).is_file():
+    if present(path / DEFLECTION):
         deflection = deflection_from_dict(read_yaml(path / DEFLECTION), arm, path / DEFLECTION)
         out["deflection"] = deflection
     out["parameters"] = rf.read_parameters(path / "parameters.csv", arm,
                                            extra=() if deflection is None
                                            else deflection.names(arm))
-    if (path / "covariance.csv").is_file():
+    if present(path / "covariance.csv"):
         out["covariance"] = rf.read_covariance(path / "covariance.csv", out["parameters"])
-    if (path / "residuals.csv").is_file():
+    if present(path / "residuals.csv"):
         out["residuals"] = rf.read_residuals(path / "residuals.csv")
-    if (path / "fit.yaml").is_file():
+    if present(path / "fit.yaml"):
         out["fit"] = rf.read_fit(path / "fit.yaml")
-    if (path / PREDICTION_COVARIANCE).is_file():
-        combined = (out.get("fit") or {}).get("combined") or []
+    if present(path / PREDICTION_COVARIANCE):
+        if "fit" not in out:
+            raise DatasetError(path / "fit.yaml", f"missing, though {PREDICTION_COVARIANCE} "
+                                                  f"is there (its 'combined' list names the "
+                                                  f"parameters that file adds)")
+        combined = out["fit"].get("combined") or []
         out["prediction_covariance"] = rf.read_covariance(
             path / PREDICTION_COVARIANCE, out["parameters"], combined=combined)
     _check_agreement(out, path)

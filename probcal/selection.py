@@ -543,8 +543,13 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
             raise CalibrationError(file, f"cross-validation fold {k + 1} of {folds} cannot "
                                          f"be fitted: {e.message}") from None
         s0 = variance_factor(res)
+        if not np.isfinite(s0):
+            raise CalibrationError(file, f"cross-validation fold {k + 1} of {folds} leaves "
+                                         f"its fit no degrees of freedom (too few poses for "
+                                         f"this model): the predictive variance cannot be "
+                                         f"cross-validated")
         table = prediction.predict_positions(res, test, sensors=train.sensors,
-                                             variance_factor=s0 if np.isfinite(s0) else 1.0)
+                                             variance_factor=s0)
         d2.append(table["mahalanobis2"].to_numpy(float))
     d2 = np.concatenate(d2)
     return {"method": "cross-validation", "folds": int(folds), "positions": int(len(d2)),

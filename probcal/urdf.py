@@ -32,6 +32,8 @@ from probcal.units import SI, Units
 
 MOVING_TYPES = ("revolute", "continuous", "prismatic")
 KNOWN_TYPES = MOVING_TYPES + ("fixed", "planar", "floating")
+#: m: a joint origin farther than this from its parent link is not a robot's (a wrong unit)
+MAX_OFFSET = 1000.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -258,6 +260,10 @@ def parse_joint(el, file) -> URDFJoint:
         links[role] = sub.get("link")
     org = el.find("origin")
     xyz = _numbers(org, "xyz", 3, (0.0, 0.0, 0.0), name, file)
+    if np.abs(xyz).max() > MAX_OFFSET:
+        raise ProbcalError(file, f"joint {name!r}: <origin xyz> {' '.join(f'{v:g}' for v in xyz)} "
+                                 f"m is beyond {MAX_OFFSET:g} m from its parent link: not a "
+                                 f"robot's geometry (URDF lengths are in metres)")
     rpy = _numbers(org, "rpy", 3, (0.0, 0.0, 0.0), name, file)
     origin = make_transform(rpy_to_matrix(rpy), xyz)
     axis = np.zeros(3)

@@ -166,8 +166,10 @@ def test_exchange_is_a_local_optimum_and_no_worse_than_greedy(index):
 
 def test_selection_errors_are_one_line():
     blocks = np.random.default_rng(5).normal(size=(10, 3, 9))
-    with pytest.raises(ProbcalError, match="at least 3 poses"):
+    with pytest.raises(ProbcalError, match="cannot determine 9 parameters .* at least 3"):
         select_poses(blocks, 2)
+    with pytest.raises(ProbcalError, match="from 10 candidates: give at least 11"):
+        select_poses(blocks, 11)
     with pytest.raises(ProbcalError, match="unknown observability index"):
         select_poses(blocks, 4, index="O9")
     with pytest.raises(ProbcalError, match="unknown selection method"):

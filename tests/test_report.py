@@ -221,7 +221,7 @@ def test_cli_report_without_dataset(sarcos, tmp_path, capsys):
     import shutil
     shutil.copytree(R, tmp_path / "R")          # a report inside: said, not refused
     assert main(["report", str(tmp_path / "R"), "--out", str(tmp_path / "R" / "r.html")]) == 0
-    assert "inside the result folder" in capsys.readouterr().err
+    assert "is inside the probcal folder" in capsys.readouterr().err
 
 
 def test_singular_values_when_fit_yaml_has_them(sarcos, tmp_path):

@@ -134,9 +134,10 @@ def _read_side(path, uncertainty: str) -> _Side:
     s0 = float(np.sqrt(chi2 / dof)) if chi2 is not None and dof else float("nan")
     if uncertainty == "scaled":
         if not np.isfinite(s0):
-            raise CalibrationError(path / "fit.yaml", "gives no chi2 and dof to scale the "
-                                                      "covariance by: compare with "
-                                                      "--uncertainty stated")
+            why = "no degrees of freedom (dof 0): s0 is unknown" if dof == 0 else \
+                "gives no chi2 and dof to scale the covariance by"
+            raise CalibrationError(path / "fit.yaml", f"{why}: compare with --uncertainty "
+                                                      f"stated")
         cov = cov * s0 ** 2
         pos_cov = None if pos_cov is None else pos_cov * s0 ** 2
     ranges = fit.get("joint_ranges")

@@ -596,8 +596,10 @@ def predict_result(result_path, q, *, uncertainty: str = "scaled", tracker: str 
     if uncertainty in ("scaled", "cv"):
         factor = model.variance_factor
         if not np.isfinite(factor):
-            raise CalibrationError(path / "fit.yaml", "gives no chi2 and dof to scale by: "
-                                                      "use --uncertainty stated")
+            dof = model.fit.get("dof")
+            why = "no degrees of freedom (dof 0): s0 is unknown" if dof == 0 else \
+                "gives no chi2 and dof to scale by"
+            raise CalibrationError(path / "fit.yaml", f"{why}: use --uncertainty stated")
         if model.fit.get("robust"):
             notes.append(f"the fit was robust ({model.fit['robust']}): s0 is a rough scale of "
                          f"the kernel-shrunk residuals, not an estimate of the noise")

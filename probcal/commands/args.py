@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
+from pathlib import Path
 
 from probcal.units import UnitError, Units
 
@@ -78,6 +80,25 @@ def check_outputs(out, plot, inputs=()) -> None:
         check_not_input(out, inputs)
 
 
+def note_inside_folders(*paths) -> None:
+    """On stderr, for each written path inside a probcal result or dataset folder: a
+    later 'calibrate --out' or 'simulate --out' there refuses to replace the folder."""
+    from probcal.dataset import MEASUREMENT_FILES
+
+    for path in paths:
+        if not path:
+            continue
+        folder = Path(path).absolute().parent
+        if (folder / "parameters.csv").is_file():
+            again = f"'probcal calibrate --out {folder}'"
+        elif any((folder / f"{k}.csv").is_file() for k in MEASUREMENT_FILES):
+            again = f"a new dataset written to {folder}"
+        else:
+            continue
+        print(f"note: {path} is inside the probcal folder {folder}: {again} then refuses "
+              f"to replace the folder (keep outputs beside it)", file=sys.stderr)
+
+
 def print_and_write(outcome, out, plot) -> int:
     """Print ``outcome.text()``, write ``outcome.table_in_units()`` to ``out`` and
     ``outcome.plot`` to ``plot`` when given (atomically), saying so; 0."""
@@ -90,4 +111,5 @@ def print_and_write(outcome, out, plot) -> int:
     if plot:
         outcome.plot(plot)
         print(f"wrote {plot}")
+    note_inside_folders(out, plot)
     return 0

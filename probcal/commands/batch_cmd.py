@@ -129,6 +129,10 @@ def register(sub) -> None:
 
 
 def _calibrate_options(args) -> dict:
+    if args.robust_k is not None and args.robust is None:
+        from probcal.errors import ProbcalError
+        raise ProbcalError(None, "--robust-k sets the robust kernel's width: give --robust "
+                                 "too")
     return {k: v for k, v in (("robust", args.robust), ("robust_k", args.robust_k),
                               ("max_iterations", args.max_iterations)) if v is not None}
 
@@ -146,6 +150,7 @@ def run_calibrate(args) -> int:
     from probcal.batch import batch_calibrate
     from probcal.graph import method_names
     methods = method_names(args.methods) if args.methods else None
+    _calibrate_options(args)                      # checked as for batch simulate
     choices = {"model": args.model, "prior": args.prior, "joint_sigma": args.joint_sigma,
                "deflection": args.deflection, "gravity": args.gravity, "folds": args.folds,
                "predictive_cv": args.predictive_cv}

@@ -2,6 +2,8 @@
 [--uncertainty scaled|stated] [--out table.csv] [--plot PNG]"""
 from __future__ import annotations
 
+from probcal.commands.args import nonnegative_int
+
 HELP_PLOT = ("figure of each compared parameter's z and of the last frame's position gaps "
              "over the postures beside what the uncertainties alone give (written "
              "atomically)")
@@ -39,7 +41,7 @@ def register(sub):
                         "random postures in the joint ranges both were calibrated over")
     p.add_argument("--samples", type=int, default=None,
                    help="number of random postures (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random postures "
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the random postures "
                                                        "(default 0)")
     p.add_argument("--out", help="CSV of the parameter table, in A's units (written "
                                  "atomically)")

@@ -10,7 +10,7 @@ from probcal.analysis.observability import INDICES
 from probcal.arms import resolve_arm
 from probcal.design import (METHODS, candidate_configurations, design_poses, memory_needed,
                             write_configurations)
-from probcal.dataset import check_output_file
+from probcal.dataset import check_not_input, check_output_file
 from probcal.errors import ProbcalError
 from probcal.commands.args import nonnegative_int, positive_int
 
@@ -95,6 +95,7 @@ def _check_memory(arm, args, marker) -> None:
 
 def run(args) -> int:
     check_output_file(args.out)
+    check_not_input(args.out, [("--arm", args.arm)])
     arm = resolve_arm(args.arm)
     rng = np.random.default_rng(args.seed)
     marker = None if args.marker is None else args.marker * arm.units.length_scale

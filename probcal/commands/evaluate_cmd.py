@@ -49,6 +49,7 @@ def _check_order(result, dataset) -> None:
 
 
 def run(args) -> int:
+    from probcal.commands.args import note_inside_folders
     from probcal.dataset import check_output_file, check_png_target, load, write_csv_atomic
     from probcal.errors import ProbcalError
     from probcal.evaluation import evaluate
@@ -72,4 +73,5 @@ def run(args) -> int:
     if args.plot:
         ev.plot(args.plot, title=f"{args.result} on {args.dataset}")
         print(f"wrote {args.plot}")
+    note_inside_folders(args.out, args.plot)
     return 0

@@ -54,6 +54,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from probcal import dataset as ds
     from probcal.arms import resolve_arm
+    from probcal.design import unit_hint
     from probcal.errors import ProbcalError
     from probcal.importers import import_wide, parse_joint_map, parse_quantity
 
@@ -72,6 +73,11 @@ def run(args) -> int:
             raise ProbcalError(None, f"{option}: {e.message}") from None
         if not value > 0:
             raise ProbcalError(None, f"{option} must be positive, got {text}")
+        low, high = ds.SIGMA_BOUNDS[kind]
+        if not low <= value <= high:
+            raise ProbcalError(None, f"{option} {text} is not a plausible sigma (at most "
+                                     f"{high:g} {'m' if kind == 'length' else 'rad'}): a "
+                                     f"wrong unit?")
         return value
 
     sensors = ds.default_sensors()
@@ -111,6 +117,11 @@ def run(args) -> int:
                       f"{'it starts' if len(absent) == 1 else 'they start'} from the "
                       f"registration on the data alone",
                       file=sys.stderr)
+    hint = unit_hint(p[arm.joint_names].to_numpy(float), arm, args.csv,
+                     read_in="--angle-unit deg", angle_unit=args.angle_unit,
+                     fix="import it with --angle-unit rad")
+    if hint:
+        print(f"warning: {hint}", file=sys.stderr)
     n_poses = p["pose"].nunique()
     rows_dropped, readings_dropped = p.attrs["rows_skipped"], p.attrs["readings_skipped"]
     skipped = [f"{_count(rows_dropped, 'CSV row')} (a joint reading missing)"] * \

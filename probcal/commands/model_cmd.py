@@ -213,11 +213,35 @@ def _load_arm_and_frames(path: Path):
 
     if path.is_dir():
         r = load_result(path)
-        return r["arm"], r["frames"], r.get("deflection")
+        return r["arm"], r["frames"], r.get("deflection"), r["parameters"]
     try:
-        return Arm.from_dict(read_yaml(path)), Frames(), None
+        return Arm.from_dict(read_yaml(path)), Frames(), None, None
     except ValueError as e:
         raise DatasetError(path, str(e)) from None
+
+
+def _check_converted_from(parameters, arm, chain, result: Path) -> None:
+    """A result's nominal (parameters.csv; ``arm`` its calibrated model) is the arm
+    ``chain`` converts to, or a ProbcalError: the calibration would be written onto
+    another robot's origins."""
+    if parameters is None or arm.joint_names != chain.arm.joint_names:
+        return          # an arm.yaml (no nominal), or other joints: said where they meet
+    units = arm.units
+    nominal = dict(zip(parameters["name"], parameters["nominal"]))
+    converted = chain.arm
+    for name, value, kind in zip(converted.param_names, converted.params,
+                                 converted.param_kinds):
+        if name not in nominal:
+            raise ProbcalError(result / "parameters.csv", f"has no {name}: RESULT was not "
+                                                          f"calibrated from this URDF chain "
+                                                          f"({chain.base} -> {chain.tip})")
+        tol = 1e-6 * (1.0 if kind == "angle" else max(1.0, np.abs(converted.params).max()))
+        if abs(float(nominal[name]) * units.scale(kind) - value) > tol:
+            raise ProbcalError(result / "parameters.csv",
+                               f"nominal {name} is {nominal[name]:.6g} {units.name(kind)}, "
+                               f"but this URDF chain ({chain.base} -> {chain.tip}) gives "
+                               f"{value / units.scale(kind):.6g}: give the URDF, --base, "
+                               f"--tip (and --no-hayati) that from-urdf converted")
 
 
 def run_to_urdf(args) -> int:
@@ -229,11 +253,12 @@ def run_to_urdf(args) -> int:
     out = check_out(args.out, "--out", {"the input URDF": urdf, "RESULT": result})
     if result.is_dir() and result.resolve() in out.resolve().parents:
         raise ProbcalError(out, "--out is inside the RESULT folder; write the URDF elsewhere")
-    arm, frames, deflection = _load_arm_and_frames(result)
+    arm, frames, deflection, parameters = _load_arm_and_frames(result)
     units = arm.units
     model = read_urdf(urdf)
     base = args.base or model.root
     chain = urdf_chain(model, base, args.tip, units=units, hayati=not args.no_hayati)
+    _check_converted_from(parameters, arm, chain, result)
     make_parent(out)
     cal = write_calibrated_urdf(urdf, chain, arm, out)
     L, A = units.length_scale, units.angle_scale

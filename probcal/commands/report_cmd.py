@@ -23,6 +23,7 @@ def register(sub):
 
 
 def run(args) -> int:
+    from probcal.commands.args import note_inside_folders
     from probcal.dataset import check_figure_folder, check_output_file
     from probcal.report import write_report
 
@@ -43,14 +44,7 @@ def run(args) -> int:
               f"{', '.join(files.figures)}) in {time.perf_counter() - t0:.1f} s")
         if files.pngs:
             print(f"wrote {len(files.pngs)} PNG files to {args.png}")
-        inside = [str(f) for f in (args.out, args.png) if f and _inside(f, args.result)]
-        if inside:
-            print(f"note: {' and '.join(inside)} inside the result folder {args.result}: a "
-                  f"later 'probcal calibrate --out {args.result}' refuses to replace it "
-                  f"(keep reports beside it)", file=sys.stderr)
+        for note in files.data.notes:                  # the page's notes, here too
+            print(f"note: {note}", file=sys.stderr)
+        note_inside_folders(args.out, *files.pngs[:1])
     return 0
-
-
-def _inside(path, folder) -> bool:
-    from pathlib import Path
-    return Path(folder).resolve() in Path(path).resolve().parents

@@ -20,6 +20,10 @@ import numpy as np
 
 from probcal.units import SI, Units
 
+#: the measurement files' own columns (docs/format.md), which no joint may be named
+FILE_COLUMNS = ("pose", "sweep", "trial", "tracker", "marker", "x", "y", "z", "qw", "qx",
+                "qy", "qz", "fx", "fy", "fz", "mx", "my", "mz")
+
 DH_FIELDS = ("theta_offset", "d", "a", "alpha")
 HAYATI_FIELDS = ("theta_offset", "a", "alpha", "beta")
 FIELD_KIND = {"theta_offset": "angle", "d": "length", "a": "length", "alpha": "angle",
@@ -94,6 +98,12 @@ class Arm:
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ModelError(f"arm {self.name!r}: duplicate joint names {sorted(dup)}")
+        taken = [n for n in names if n in FILE_COLUMNS or n[:4] == "tau_" and n[4:] in names]
+        if taken:
+            raise ModelError(f"arm {self.name!r}: joint name{'s' * (len(taken) > 1)} "
+                             f"{', '.join(map(repr, taken))} would be a column of the dataset "
+                             f"files, which have {', '.join(FILE_COLUMNS)} and tau_<joint>: "
+                             f"rename {'them' if len(taken) > 1 else 'it'}")
 
     # --- sizes and names -------------------------------------------------------------
     @property
@@ -179,6 +189,8 @@ class Arm:
         for i, jd in enumerate(raw):
             if not isinstance(jd, dict) or "name" not in jd:
                 raise ModelError(f"joint {i + 1} must be a mapping with a 'name'")
+            if not isinstance(jd["name"], (str, int)) or isinstance(jd["name"], bool):
+                raise ModelError(f"joint {i + 1}: name must be a text, got {jd['name']!r}")
             name = str(jd["name"])
             known = {"name", "type", "a", "d", "alpha", "theta_offset", "beta", "limits"}
             extra = set(jd) - known
@@ -190,7 +202,7 @@ class Arm:
 
             def num(key, scale, default=0.0):
                 v = jd.get(key, default)
-                if isinstance(v, bool):
+                if isinstance(v, (bool, str)):
                     raise ModelError(f"joint {name!r}: {key} is not a number ({v!r})")
                 try:
                     v = float(v)
@@ -205,7 +217,7 @@ class Arm:
                 lim = jd["limits"]
                 qs = L if jtype == "prismatic" else A
                 if not isinstance(lim, (list, tuple)) or len(lim) != 2 or \
-                        any(isinstance(v, bool) for v in lim):
+                        any(isinstance(v, (bool, str)) for v in lim):
                     raise ModelError(f"joint {name!r}: limits must be [low, high], got {lim!r}")
                 try:
                     lo, hi = (float(lim[0]) * qs, float(lim[1]) * qs)
@@ -219,7 +231,10 @@ class Arm:
                 name=name, type=jtype, a=num("a", L), d=num("d", L), alpha=num("alpha", A),
                 theta_offset=num("theta_offset", A),
                 beta=num("beta", A) if "beta" in jd else None, limits=limits))
-        return cls(name=str(data.get("name", "arm")), joints=tuple(joints), units=units)
+        arm_name = data.get("name", "arm")
+        if not isinstance(arm_name, (str, int)) or isinstance(arm_name, bool):
+            raise ModelError(f"name must be a text, got {arm_name!r}")
+        return cls(name=str(arm_name), joints=tuple(joints), units=units)
 
     def to_dict(self, units: Units | None = None) -> dict:
         """The ``arm.yaml`` mapping in ``units`` (default: the arm's own)."""

@@ -285,6 +285,8 @@ MODEL_TEXT = ("q_link = q' + compliance * m + backlash * tanh(m / smoothing), q'
               "(compliance * mean_moment + backlash * mean_tanh), m the moment arm at q' of a "
               "unit force along gravity at load_point about the joint's axis (the means, over "
               "the fitted poses, 0 when absent)")
+#: m: a load point or smoothing beyond this is not an arm's (a wrong unit, most likely)
+MAX_LENGTH = 100.0
 #: per joint: the two terms, and optionally the reference (0 when absent: older files)
 JOINT_KEYS = TERMS + ("mean_moment", "mean_tanh")
 KEYS = ("units", "model", "gravity", "load_point", "smoothing", "joints")
@@ -322,9 +324,12 @@ def from_dict(data, arm: Arm, file=None) -> Deflection:
     if not np.any(gravity):
         fail("gravity must not be zero")
     load = _vector3(data["load_point"], file, "load_point") * L
+    if not np.linalg.norm(load) <= MAX_LENGTH:
+        fail(f"load_point is {np.linalg.norm(load):.3g} m from the last frame, beyond "
+             f"{MAX_LENGTH:g} m: a wrong unit?")
     smoothing = _number(data["smoothing"], file, "smoothing")
-    if not smoothing > 0:
-        fail(f"smoothing must be above 0, got {smoothing!r}")
+    if not 0 < smoothing * L <= MAX_LENGTH:
+        fail(f"smoothing must be above 0 and at most {MAX_LENGTH:g} m, got {smoothing!r}")
     joints = data["joints"]
     if not isinstance(joints, dict) or not joints:
         fail("joints must map each deflecting joint to its compliance and backlash")

@@ -91,6 +91,12 @@ class Options:
         need(self.cpa_points >= 3, f"cpa_points must be at least 3, got {self.cpa_points}")
         need(0.0 < self.cpa_range <= 1.0, f"cpa_range must be in (0, 1], got {self.cpa_range}")
         need(self.jmm_repeats >= 1, f"jmm_repeats must be at least 1, got {self.jmm_repeats}")
+        for name in ("cpa_range", "jmm_torque", "jmm_force", "preload", "link_mass",
+                     "length_sigma", "angle_sigma", "offset_sigma"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float, np.integer, np.floating))
+                 and not isinstance(v, bool) and np.isfinite(v),
+                 f"{name} must be a finite number, got {v!r}")
         need(self.jmm_torque > 0, f"jmm_torque must be > 0, got {self.jmm_torque}")
         need(self.jmm_force > 0, f"jmm_force must be > 0, got {self.jmm_force}")
         need(self.preload >= 0, f"preload must be >= 0, got {self.preload}")
