@@ -108,12 +108,33 @@ def marginal_covariance(problem: Problem, values, keys: list, file=None) -> np.n
     R = np.linalg.qr(A / scale, mode="r")
     d = np.abs(np.diag(R))
     if A.shape[0] < A.shape[1] or d.min(initial=1.0) < 1e-10 * d.max(initial=1.0):
-        raise CalibrationError(file, "the covariance cannot be computed: the data leave a "
-                                     "direction of the frames or parameters undetermined")
+        V = np.linalg.svd(A / scale, full_matrices=True)[2]
+        names = np.array(_column_names(problem, all_keys))[np.argsort(-np.abs(V[-1]))[:3]]
+        raise CalibrationError(file, f"the covariance cannot be computed: the data leave a "
+                                     f"direction of the frames or parameters undetermined "
+                                     f"(mostly {', '.join(names)})")
     Rinv = np.linalg.inv(R)
     cov = (Rinv @ Rinv.T) / np.outer(scale, scale)
     m = sum(problem.dims[k] for k in keys)
     return cov[:m, :m]
+
+
+def _column_names(problem: Problem, keys) -> list[str]:
+    """A name per tangent column of ``keys`` (in order): DH parameters by name, a pose's
+    six components as rot x..z, trans x..z (GTSAM's Pose3 tangent), others by index."""
+    arm, free = problem.layout.arm, problem.layout.free
+    labels = {k: (label, kind) for k, label, kind in problem.nuisance_keys}
+    out = []
+    for k in keys:
+        if k in problem.dh_keys:
+            j = problem.dh_keys.index(k)
+            out += [n for n, f in zip(arm.param_names[4 * j:4 * j + 4], free[4 * j:4 * j + 4])
+                    if f]
+            continue
+        label, kind = labels.get(k, (str(k), "vector"))
+        parts = {"pose3": ("rx", "ry", "rz", "tx", "ty", "tz"), "point3": ("x", "y", "z")}
+        out += [f"{label}.{c}" for c in parts.get(kind, range(problem.dims[k]))]
+    return out
 
 
 def linear_blocks(problem: Problem):

@@ -225,3 +225,24 @@ def test_to_urdf_refuses_a_chain_the_result_was_not_converted_from(tmp_path, cap
     assert run(["model", "to-urdf", str(tmp_path / "R"), "--urdf", str(urdf), "--base",
                 "base_footprint", "--tip", "wrist_ft_tool_link", "--out",
                 str(tmp_path / "x.urdf")]) == 0
+
+
+SCARA = """name: scara
+units: {length: mm, angle: deg}
+joints:
+- {name: j1, a: 300, limits: [-150, 150]}
+- {name: j2, a: 250, alpha: 180, limits: [-140, 140]}
+- {name: j3, type: prismatic, limits: [0, 200]}
+- {name: j4, limits: [-360, 360]}
+"""
+
+
+def test_an_undetermined_direction_is_named(tmp_path, capsys):
+    (tmp_path / "scara.yaml").write_text(SCARA)
+    assert main(["simulate", "--arm", str(tmp_path / "scara.yaml"), "--methods", "cpa",
+                 "--out", str(tmp_path / "D")]) == 0
+    capsys.readouterr()
+    assert run(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R")]) == 2
+    err = one_line_error(capsys, "undetermined (mostly ")
+    names = err.split("(mostly ")[1].rstrip(")").split(", ")
+    assert len(names) == 3 and all(n.startswith(("j", "tracker.", "circle.")) for n in names)
