@@ -1,6 +1,6 @@
 """Built-in arm models, and arms named either by a built-in name or by an ``arm.yaml`` path.
 
-The built-in models are package data, ``probcal/arms/<name>.yaml``, each a FORMAT.md
+The built-in models are package data, ``probcal/arms/<name>.yaml``, each a docs/format.md
 ``arm.yaml`` (units m and deg) with a ``limits: [low, high]`` key per joint (the joint
 reading's range, in the file's units). Each file names where its numbers come from in a
 top-level ``# source: ...`` comment line; docs/arms.md says more.

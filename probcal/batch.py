@@ -648,6 +648,14 @@ def _run(out: Path, kind: str, settings: dict, columns: list[str], keys: list[st
          progress: bool, label: str) -> BatchReport:
     """The shared driver: lock, check settings, repair the summary, run what is not done."""
     t0 = time.perf_counter()
+    if workers is not None and (isinstance(workers, bool) or not isinstance(
+            workers, (int, np.integer)) or workers < 0):
+        raise ProbcalError(None, f"workers must be an integer >= 0 (0: in this process), got "
+                                 f"{workers!r}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(
+            chunk, (int, np.integer)) or chunk < 0):
+        raise ProbcalError(None, f"chunk must be an integer >= 1 (or 0/None: chosen), got "
+                                 f"{chunk!r}")
     with _locked(out):
         pending = _check_settings(out, kind, settings)
         _remove_leftovers(out)
@@ -906,6 +914,10 @@ def batch_simulate(arm: Arm, methods, out: str | Path, *, profile: str = "ideal"
     if isinstance(seeds, (int, np.integer)) or isinstance(seeds, str):
         raise ProbcalError(None, f"seeds must be a list or range of integers (parse_seeds "
                                  f"reads '0:100'), got {seeds!r}")
+    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, (int, np.integer))
+           or s < 0]
+    if bad:
+        raise ProbcalError(None, f"seeds must be integers >= 0, got {bad[0]!r}")
     seeds = [int(s) for s in seeds]
     if len(set(seeds)) != len(seeds):
         raise ProbcalError(None, "seeds repeat")

@@ -52,9 +52,16 @@ def prior_vector(arm, dh_prior_sigma) -> np.ndarray | None:
     """(4n,) prior sigmas from a (length, angle) pair or a (4n,) array (SI)."""
     if dh_prior_sigma is None:
         return None
-    prior = np.asarray(dh_prior_sigma, dtype=float)
+    try:
+        prior = np.asarray(dh_prior_sigma, dtype=float)
+    except (TypeError, ValueError):
+        prior = np.array([np.nan])
     if prior.shape == (2,):
         prior = np.array([prior[0] if k == "length" else prior[1] for k in arm.param_kinds])
+    if prior.shape != (arm.n_params,) or not np.all(np.isfinite(prior) & (prior > 0)):
+        raise CalibrationError(None, f"dh_prior_sigma must be (length, angle) or one sigma per "
+                                     f"DH parameter ({arm.n_params}), finite and above 0, got "
+                                     f"{dh_prior_sigma!r}")
     return prior
 
 
@@ -86,6 +93,7 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     t0 = time.perf_counter()
     dataset = as_dataset(dataset)
     check_robust(robust, robust_k)
+    _check_arguments(dataset, max_iterations, hold, start, gravity)
     meas = measurements(dataset, methods)
     meas.wrench_span, span_note = _wrench_span(meas, wrench_span)
     if start is not None and meas.methods == ["open-loop"]:
@@ -136,6 +144,29 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         result.fit["wrench_span"] = span_note
     result.fit["seconds"]["total"] = time.perf_counter() - t0
     return result
+
+
+def _check_arguments(dataset, max_iterations, hold, start, gravity) -> None:
+    """calibrate's other arguments, each a CalibrationError naming it."""
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) \
+            or max_iterations < 1:
+        raise CalibrationError(None, f"max_iterations must be an integer of at least 1, got "
+                                     f"{max_iterations!r}")
+    n = dataset.arm.n_params
+    if hold is not None and np.shape(hold) != (n,):
+        raise CalibrationError(None, f"hold must be a ({n},) mask over the DH parameters, got "
+                                     f"shape {np.shape(hold)}")
+    if start is not None and not isinstance(start, Result):
+        raise CalibrationError(None, f"start must be a probcal.solve.Result (a fit of this "
+                                     f"arm), got {type(start).__name__}")
+    if gravity is not None:
+        try:
+            g = np.asarray(gravity, dtype=float)
+        except (TypeError, ValueError):
+            g = np.zeros(0)
+        if g.shape != (3,) or not np.all(np.isfinite(g)) or not np.any(g):
+            raise CalibrationError(None, f"gravity must be a finite, non-zero 3-vector in frame "
+                                         f"0, got {gravity!r}")
 
 
 def _pinned_offsets(arm, hold, prior) -> set:

@@ -26,6 +26,8 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="probcal", description="Robot kinematic calibration with uncertainty.")
+    from probcal import __version__
+    parser.add_argument("--version", action="version", version=f"probcal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
@@ -69,9 +71,17 @@ def main(argv=None) -> int:
                                                         else argv)))
     restore = _terminate_as_interrupt()
     try:
-        code = int(args.func(args) or 0)
-        sys.stdout.flush()                  # a full disk shows here, not at exit
-        return code
+        code = _run(args)
+    finally:
+        restore()
+    return _flushed(code)
+
+
+def _run(args) -> int:
+    """The command's exit status; probcal's errors and interruptions as one line."""
+    import errno
+    try:
+        return int(args.func(args) or 0)
     except Terminated:
         print("probcal: terminated", file=sys.stderr)
         return 143
@@ -86,20 +96,43 @@ def main(argv=None) -> int:
         print("probcal: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:                 # output piped into a command that stopped reading
-        import os
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _drop_stdout()
         return 0
-    except OSError as e:                    # e.g. the standard output on a full disk
-        import os
-        what = f"{e.filename}" if e.filename else "cannot write the standard output"
-        print(f"probcal: error: {what}: {e.strerror or e}", file=sys.stderr)
-        try:                                # drop what could not be written
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except OSError:
-            pass
+    except OSError as e:
+        if e.filename:
+            what = f"{e.filename}: "
+        elif e.errno in (errno.ENOSPC, errno.EIO, errno.EDQUOT):
+            what = "cannot write the standard output: "      # a print on a full disk
+            _drop_stdout()
+        else:
+            what = ""
+        print(f"probcal: error: {what}{e.strerror or e}", file=sys.stderr)
         return 2
-    finally:
-        restore()
+
+
+def _flushed(code: int) -> int:
+    """``code`` once the standard output is written out: a full disk is one line and exit
+    2 (not a report from the interpreter at exit), a closed pipe is quiet."""
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _drop_stdout()
+    except OSError as e:
+        print(f"probcal: error: cannot write the standard output: {e.strerror or e}",
+              file=sys.stderr)
+        _drop_stdout()
+        return 2
+    return code
+
+
+def _drop_stdout() -> None:
+    """Point the standard output at /dev/null: what could not be written is dropped, so
+    the interpreter's own flush at exit does not fail again."""
+    import os
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 class Terminated(BaseException):

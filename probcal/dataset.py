@@ -1,4 +1,4 @@
-"""Read, validate and write a dataset folder (the FORMAT.md layout).
+"""Read, validate and write a dataset folder (the docs/format.md layout).
 
 A dataset is a folder::
 
@@ -229,11 +229,20 @@ def write_text_atomic(path: str | Path, text: str, encoding: str = "utf-8") -> N
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
+        _remove_quietly(tmp)
         raise DatasetError(path, f"cannot write: {e.strerror or e}") from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _remove_quietly(tmp)
         raise
+
+
+def _remove_quietly(path: Path) -> None:
+    """Remove a temporary file if it is there; never raise (the caller's error is the one
+    to report: a parent that is a file makes the unlink fail too)."""
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def write_yaml_atomic(path: str | Path, data) -> None:
@@ -1003,6 +1012,12 @@ def _file_table(df: pd.DataFrame, kind: str, arm: Arm, file) -> pd.DataFrame:
                 out[c] = kind
     for c, s in _scales(kind, arm).items():
         out[c] = out[c].to_numpy(dtype=float) / s
+    numeric = [c for c in required if c not in ID_COLUMNS[kind]]
+    bad = ~np.isfinite(out[numeric].to_numpy(dtype=float))
+    if bad.any():
+        i, j = map(int, np.argwhere(bad)[0])
+        raise DatasetError(file, f"cannot write: {numeric[j]} is not a finite number at row "
+                                 f"{i} (load would refuse the file)")
     known = _canonical(kind, arm, quat)
     return out[known + [c for c in out.columns if c not in known]]
 
@@ -1037,11 +1052,58 @@ def as_dataset(data, what: str = "dataset") -> "Dataset":
     """``data`` itself when a :class:`Dataset`, the folder it names (:func:`load`) when a
     path; anything else is a ProbcalError (library callers pass either)."""
     if isinstance(data, Dataset):
+        check_tables(data)
         return data
     if isinstance(data, (str, Path)):
         return load(data)
     raise ProbcalError(None, f"{what}: expected a Dataset or a dataset folder path, got "
                              f"{type(data).__name__}")
+
+
+def check_tables(ds: Dataset) -> None:
+    """A Dataset built in memory holds what :func:`load` would give: an arm, frames and
+    sensors, and tables (SI) that are DataFrames with rows, the columns of their file
+    (docs/format.md; ``tracker`` and ``marker`` included) and finite numbers; else a
+    DatasetError naming the table."""
+    for name, want in (("arm", Arm), ("frames", Frames), ("sensors", Sensors)):
+        if not isinstance(getattr(ds, name), want):
+            got = type(getattr(ds, name)).__name__
+            raise DatasetError(ds.path, f"the dataset's {name} is {got}, not a {want.__name__}")
+    arm = ds.arm
+    for kind in MEASUREMENT_FILES:
+        table = getattr(ds, kind)
+        if table is None:
+            continue
+        where = f"{kind}.csv" if ds.path is None else Path(ds.path) / f"{kind}.csv"
+        where = f"{where} (the {kind} table in memory)" if ds.path is None else where
+        if not isinstance(table, pd.DataFrame):
+            raise DatasetError(where, f"is {type(table).__name__}, not a pandas DataFrame")
+        if len(table) == 0:
+            raise DatasetError(where, "has no rows (leave the table out: None)")
+        quat = any(c in table.columns for c in QUAT)
+        names = list(NAME_COLUMNS) if kind != "wrenches" else []
+        need = _canonical(kind, arm, quat)
+        missing = [c for c in need if c not in table.columns]
+        if missing:
+            raise DatasetError(where, f"missing columns {', '.join(missing)} (the arm's joints "
+                                      f"are {_joint_list(arm)})")
+        numeric = [c for c in need if c not in names and c not in ID_COLUMNS[kind]]
+        _, hit = numeric_values(table, numeric)
+        if hit is not None:
+            i, c = hit
+            raise DatasetError(where, f"{c} is {str(table[c].iloc[i])!r} at row {i} (table "
+                                      f"index {table.index[i]!r}): not a finite number")
+
+
+def numeric_values(table: pd.DataFrame, columns) -> tuple[np.ndarray, tuple | None]:
+    """``table[columns]`` as floats (text that is no number becomes NaN), and (row
+    position, column) of the first value that is not a finite number, or None."""
+    values = table[list(columns)].apply(pd.to_numeric, errors="coerce").to_numpy(float)
+    bad = ~np.isfinite(values)
+    if not bad.any():
+        return values, None
+    i, j = map(int, np.argwhere(bad)[0])
+    return values, (i, list(columns)[j])
 
 
 def load(path: str | Path) -> Dataset:
@@ -1112,7 +1174,7 @@ def load(path: str | Path) -> Dataset:
 
 
 def write(dataset: Dataset, path: str | Path) -> None:
-    """Write ``dataset`` as a FORMAT.md folder in ``dataset.arm.units``, atomically.
+    """Write ``dataset`` as a docs/format.md folder in ``dataset.arm.units``, atomically.
 
     The folder is built next to ``path`` and moved into place when complete; an
     existing dataset folder at ``path`` is replaced only then.

@@ -36,7 +36,8 @@ from scipy.linalg import solve_triangular
 
 from probcal.analysis.observability import (INDICES, PoseJacobians, index_from_eigenvalues,
                                             marker_transform, observability_indices, pose_jacobians)
-from probcal.dataset import QUAT, Dataset, Sensors, read_text, write_csv_atomic
+from probcal.dataset import (QUAT, Dataset, Sensors, beyond_limits, limits_text, read_text,
+                             write_csv_atomic)
 from probcal.errors import DatasetError, ProbcalError
 from probcal.model.arm import Arm, joint_scales
 from probcal.sensors import GaussianJoints, GaussianTracker
@@ -292,7 +293,10 @@ def configurations_table(arm: Arm, q) -> pd.DataFrame:
 
 
 def write_configurations(path, arm: Arm, q) -> None:
-    """Write configurations ``q`` (K, n, SI) as a CSV in the arm's units, atomically."""
+    """Write configurations ``q`` (K, n, SI) as a CSV in the arm's units, atomically;
+    never over a dataset's or result's own files (a DatasetError)."""
+    from probcal.dataset import check_output_file
+    check_output_file(path, "the configurations file")
     write_csv_atomic(path, configurations_table(arm, q))
 
 
@@ -359,19 +363,15 @@ def read_configurations_with_ids(path, arm: Arm) -> tuple[np.ndarray, np.ndarray
     return q * joint_scales(arm), ids
 
 
-#: a configurations CSV's reading may pass a joint limit by this share of its range
-LIMIT_SLACK = 0.05
-
-
 def read_postures(path, arm: Arm, whose: str = "the result's arm"
                   ) -> tuple[np.ndarray, str, np.ndarray]:
     """Joint readings (K, n, SI) from a dataset folder (its poses.csv, one row per pose)
     or a configurations CSV (:func:`read_configurations`), a few words on the source, and
     an id per configuration (the dataset's pose ids; the CSV's row order from 0). A
     dataset of another arm than ``arm`` (``whose``, for the message), or without poses,
-    or a CSV reading beyond the joint limits by more than :data:`LIMIT_SLACK` of the
-    joint's range (a wrong unit, most likely; real readings pass a limit by a little, as
-    a dataset's may), is a DatasetError naming the file."""
+    or a CSV reading beyond the joint limits by more than
+    :data:`probcal.dataset.LIMIT_MARGIN` of the joint's range (as a dataset's readings may:
+    beyond that, a wrong unit most likely), is a DatasetError naming the file."""
     from probcal.dataset import load
 
     path = Path(path)
@@ -381,18 +381,12 @@ def read_postures(path, arm: Arm, whose: str = "the result's arm"
     if path.is_dir():
         return dataset_postures(load(path), arm, whose)
     q, ids = read_configurations_with_ids(path, arm)
-    lim = arm.limits()
-    slack = LIMIT_SLACK * (lim[:, 1] - lim[:, 0])
-    bad = np.argwhere((q < lim[:, 0] - slack) | (q > lim[:, 1] + slack))
-    if len(bad):
-        k, j = bad[0]
-        joint = arm.joints[j]
-        s, unit = ((arm.units.length_scale, arm.units.length) if joint.is_prismatic else
-                   (arm.units.angle_scale, arm.units.angle))
-        raise DatasetError(path, f"row {k + 2}: {joint.name} = {q[k, j] / s:.6g} {unit} is "
-                                 f"outside its limits [{lim[j, 0] / s:.6g}, "
-                                 f"{lim[j, 1] / s:.6g}] {unit} (the file is read in the "
-                                 f"arm's units, {arm.units.length} and {arm.units.angle})")
+    hit = beyond_limits(q, arm)
+    if hit is not None:
+        k, j = hit
+        raise DatasetError(path, f"row {k + 2}: {limits_text(arm, j, q[k, j], arm.units)}; "
+                                 f"the file is read in the arm's units, {arm.units.length} "
+                                 f"and {arm.units.angle}")
     return q, f"the configurations of {path}", ids
 
 

@@ -169,7 +169,7 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
     :class:`probcal.dataset.Dataset` with poses). ``uncertainty``: 'stated', 'scaled' (by
     the fit's variance factor), 'cv' (scaled, times the cross-validated factor) or
     'none'. ``without_deflection``: the folder's arm.yaml and frames.yaml alone, its
-    deflection.yaml ignored (what a tool reading only FORMAT.md's files predicts)."""
+    deflection.yaml ignored (what a tool reading only docs/format.md's files predicts)."""
     if uncertainty not in UNCERTAINTY:
         raise ArgumentError(None, f"uncertainty must be one of {', '.join(UNCERTAINTY)}, got "
                                   f"{uncertainty!r}")

@@ -1,9 +1,9 @@
-"""Import measurements from other layouts into a FORMAT.md dataset.
+"""Import measurements from other layouts into a docs/format.md dataset.
 
 The "wide" layout (the TIAGo/Qualisys data, FIGAROH): one CSV row per static pose, with
 one column per joint and one group of columns per tracked point, e.g. ``x1, y1, z1`` (a
 point) or ``x, y, z, qw, qx, qy, qz`` (a point with orientation). Each row becomes one
-``pose`` of ``poses.csv`` with one row per marker (FORMAT.md: several markers of one pose
+``pose`` of ``poses.csv`` with one row per marker (docs/format.md: several markers of one pose
 are several rows with the same ``pose``).
 
 Units: the CSV's lengths (marker coordinates, prismatic joints) are in ``length_unit``
@@ -89,7 +89,7 @@ def detect_marker_groups(columns, prefix: str = "p") -> list[MarkerColumns]:
     return out
 
 
-#: units a command-line quantity may carry beyond the dataset units of FORMAT.md
+#: units a command-line quantity may carry beyond the dataset units of docs/format.md
 QUANTITY_LENGTHS = {**LENGTH_TO_SI, "cm": 1e-2, "um": 1e-6}
 QUANTITY_ANGLES = {**ANGLE_TO_SI, "mrad": 1e-3, "urad": 1e-6}
 #: a command-line quantity: a number and an optional unit (groups: number, unit)
@@ -157,7 +157,7 @@ def read_wide(csv_path, arm: Arm, *, markers="auto", joint_map: dict | None = No
               tracker: str = "tracker", length_unit: str = "m", angle_unit: str = "rad",
               pose_column: str | None = None, marker_prefix: str = "p",
               skip_nan: bool = False) -> pd.DataFrame:
-    """A wide CSV -> the SI ``poses`` table of FORMAT.md (one row per pose and marker).
+    """A wide CSV -> the SI ``poses`` table of docs/format.md (one row per pose and marker).
 
     ``markers``: "auto" (groups ``x<k>,y<k>,z<k>`` named ``<marker_prefix><k>``) or a list
     of :class:`MarkerColumns` / spec strings ``"p1=x1,y1,z1"``. ``joint_map``: {arm joint:

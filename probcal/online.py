@@ -1,6 +1,6 @@
 """Online calibration: update the estimate as open-loop measurements stream in.
 
-The stream is a FORMAT.md ``poses`` table (SI) cut into chunks of consecutive poses
+The stream is a docs/format.md ``poses`` table (SI) cut into chunks of consecutive poses
 (:func:`chunks`); each chunk is a small batch. Two estimators, with the batch graph's
 variables, measurement model and whitening (:mod:`probcal.factors.pose_tracker`):
 
@@ -112,6 +112,8 @@ class _Online:
             raise ProbcalError(None, f"warmup must be at least 1 pose, got {warmup}")
         if not 0.0 < alarm < 1.0:
             raise ProbcalError(None, f"alarm must be in (0, 1), got {alarm}")
+        from probcal.dataset import as_dataset
+        template = as_dataset(template, "template")
         self.template = template
         self.warmup = warmup
         self.alarm = alarm
@@ -149,9 +151,9 @@ class _Online:
         """The chunk as the estimators need it: ``pose``, the template arm's joint columns
         and ``x, y, z`` (``qw, qx, qy, qz`` if the template's poses have them), finite
         numbers, readings within the arm's limits (as :func:`probcal.dataset.load`
-        checks them); ``tracker`` and ``marker`` default to ``poses`` (FORMAT.md). Raises
+        checks them); ``tracker`` and ``marker`` default to ``poses`` (docs/format.md). Raises
         ProbcalError naming the chunk and what is wrong."""
-        from probcal.dataset import QUAT, beyond_limits, limits_text
+        from probcal.dataset import QUAT, beyond_limits, limits_text, numeric_values
         arm = self.template.arm
         where = f"chunk {self.chunks_ + 1}"
         if not isinstance(poses, pd.DataFrame):
@@ -165,14 +167,12 @@ class _Online:
             raise ProbcalError(None, f"{where}: missing columns {', '.join(missing)} (the arm's "
                                      f"joints are {', '.join(arm.joint_names)})")
         numeric = needed[1:]
-        values = poses[numeric].apply(pd.to_numeric, errors="coerce").to_numpy(float)
-        bad = ~np.isfinite(values)
-        if bad.any():
-            i, j = map(int, np.argwhere(bad)[0])
-            raise ProbcalError(None, f"{where}: {numeric[j]} of pose "
+        values, hit = numeric_values(poses, numeric)
+        if hit is not None:
+            i, c = hit
+            raise ProbcalError(None, f"{where}: {c} of pose "
                                      f"{_plain_text(poses['pose'].iloc[i])} is "
-                                     f"{_plain_text(poses[numeric[j]].iloc[i])}, not a finite "
-                                     f"number")
+                                     f"{_plain_text(poses[c].iloc[i])}, not a finite number")
         hit = beyond_limits(values[:, :arm.n], arm)
         if hit is not None:
             i, j = hit
@@ -475,6 +475,9 @@ class EKFCalibrator(_Online):
                  tol: float = 1e-7):
         super().__init__(template, warmup=warmup, alarm=alarm, tol=tol)
         self.prior_sigma = {**PRIOR_SIGMA, **(prior_sigma or {})}
+        if not (np.isfinite(process_noise) and process_noise >= 0):
+            raise ProbcalError(None, f"process_noise must be a finite number >= 0, got "
+                                     f"{process_noise!r}")
         self.process_noise = float(process_noise)
 
     def _start(self, buffered) -> list[Step]:
@@ -589,6 +592,8 @@ def run_online(dataset: Dataset, method: str = "isam2", chunk: int = 10, **optio
     classes = {"isam2": ISAM2Calibrator, "ekf": EKFCalibrator}
     if method not in classes:
         raise ProbcalError(None, f"unknown online method {method!r} (use isam2 or ekf)")
+    from probcal.dataset import as_dataset
+    dataset = as_dataset(dataset)
     if dataset.poses is None:
         raise ProbcalError(dataset.path, "online calibration needs open-loop poses")
     return classes[method](dataset, **options).run(dataset.poses, chunk)

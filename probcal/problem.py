@@ -7,7 +7,7 @@ Initial values need no user guesses (frames.yaml is optional):
   seen only by CPA is registered by matching the fitted axes to the nominal arm's axes;
 - JMM: the Jacobian from the closed form (torques against wrenches), its screw axes
   registered to the nominal arm's axes give the sensor frame; ``c`` from the same fit.
-Where frames.yaml does give a guess (FORMAT.md: nominal guesses), it is a candidate too
+Where frames.yaml does give a guess (docs/format.md: nominal guesses), it is a candidate too
 (open loop: the guessed tracker and marker, and the registration started from the
 guessed marker; JMM: the guessed sensor frame), and the candidate that fits that
 method's own data best is the start.

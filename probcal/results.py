@@ -1,4 +1,4 @@
-"""Write and read a calibration result folder (FORMAT.md), in the dataset's units.
+"""Write and read a calibration result folder (docs/format.md), in the dataset's units.
 
 | file              | contents |
 |-------------------|----------|
@@ -194,7 +194,7 @@ def load_result(path: str | Path, *, frames_required: bool = True,
     frames.yaml must be there; covariance.csv, residuals.csv and fit.yaml may be left
     out, but a file that is there is validated: anything malformed, non-numeric, NaN or
     inconsistent is a :class:`DatasetError` naming the file and what is wrong.
-    ``without_deflection``: the rigid part alone, as a reader of FORMAT.md's files only
+    ``without_deflection``: the rigid part alone, as a reader of docs/format.md's files only
     sees it: deflection.yaml is validated, then left out, and its parameters' rows with it
     (the covariance of the others is their marginal one).
     """

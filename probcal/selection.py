@@ -329,6 +329,9 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
     ``flange_start``: a flange fit of this dataset to start the flange rung from (its
     held parameters; else the full fit is made first).
     """
+    from probcal.dataset import as_dataset
+    dataset = as_dataset(dataset)
+    validation = None if validation is None else as_dataset(validation, "validation")
     file = None if dataset.path is None else str(dataset.path)
     if dataset.poses is None:
         raise CalibrationError(file, "model selection scores marker positions: it needs "
@@ -511,6 +514,8 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
     (``sqrt(mean d^2 / 3)``), ``mean_mahalanobis2``, ``within_1_2_3_sigma`` (the shares
     of the held-out positions within 1, 2, 3 sigma before the factor) and ``seconds``."""
     from probcal.analysis import prediction
+    from probcal.dataset import as_dataset
+    dataset = as_dataset(dataset)
 
     file = None if dataset.path is None else str(Path(dataset.path) / "poses.csv")
     if dataset.poses is None or len(dataset.poses) == 0:
@@ -520,6 +525,9 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
         raise CalibrationError(file, f"the predictive variance is cross-validated on the "
                                      f"tracker poses, but the calibration used "
                                      f"{', '.join(result.methods)} only (add open-loop)")
+    differ = joints_differ(result.nominal_arm, dataset.arm)
+    if differ:
+        raise CalibrationError(file, f"not the result's arm: {differ}")
     n_poses = dataset.poses["pose"].nunique()
     if not 2 <= folds <= n_poses:
         raise CalibrationError(file, f"--folds must be between 2 and the number of poses "
@@ -615,6 +623,9 @@ def select_joint_sigma(dataset: Dataset, methods=None, *, rung: str = "full",
     """The revolute joint-reading sigma (rad) of ``sigmas`` with the smallest error on
     poses not fitted (as :func:`select_model`, one rung); and fit.yaml's
     ``joint_sigma_selection`` mapping (angles in the dataset's units)."""
+    from probcal.dataset import as_dataset
+    dataset = as_dataset(dataset)
+    validation = None if validation is None else as_dataset(validation, "validation")
     t0 = time.perf_counter()
     units = dataset.arm.units
     stated = float(dataset.sensors.joints["sigma"])

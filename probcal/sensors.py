@@ -26,7 +26,7 @@ Numbers (the seed paper, Hollerbach et al. 1993, unless marked otherwise):
   profile assumes calibrated sensors with a residual peak of 4 LSB (0.098 %), see
   :mod:`probcal.simulate.profiles` and docs/methods.md.
 - Joint torque sensors: 1:2000 resolution, 0.1 % full-scale noise; systematic: an offset
-  N(0, 0.1 % FS) per sensor (our choice; a constant offset is absorbed by FORMAT.md's ``c``)
+  N(0, 0.1 % FS) per sensor (our choice; a constant offset is absorbed by docs/format.md's ``c``)
   and an optional gain error (default 0: no seed figure).
 - Wrist F/T sensor, Assurance Technology FT 500/3000: 500 lbf and 3000 in-lbf full scale,
   1 % accuracy including cross-coupling: a fixed 6x6 matrix error per sensor, entries

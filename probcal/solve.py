@@ -108,7 +108,7 @@ def marginal_covariance(problem: Problem, values, keys: list, file=None) -> np.n
     R = np.linalg.qr(A / scale, mode="r")
     d = np.abs(np.diag(R))
     if A.shape[0] < A.shape[1] or d.min(initial=1.0) < 1e-10 * d.max(initial=1.0):
-        V = np.linalg.svd(A / scale, full_matrices=True)[2]
+        V = np.linalg.svd(R, full_matrices=True)[2]          # A's: R is its QR factor
         names = np.array(_column_names(problem, all_keys))[np.argsort(-np.abs(V[-1]))[:3]]
         raise CalibrationError(file, f"the covariance cannot be computed: the data leave a "
                                      f"direction of the frames or parameters undetermined "

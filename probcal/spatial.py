@@ -212,7 +212,7 @@ def invert_transform(T):
 
 
 def pose_to_transform(xyz, rpy):
-    """A FORMAT.md pose ``{xyz, rpy}`` (SI, rad) to a 4x4 transform."""
+    """A docs/format.md pose ``{xyz, rpy}`` (SI, rad) to a 4x4 transform."""
     return make_transform(rpy_to_matrix(rpy), xyz)
 
 

@@ -26,6 +26,7 @@ from probcal.arms import resolve_arm
 from probcal.calibration import calibrate
 from probcal.online import ISAM2Calibrator, chunks
 from probcal.simulate.experiment import simulate
+from probcal.commands.args import positive_int
 
 
 def stream(dataset, size: int, **options) -> tuple[list[float], float, object]:
@@ -52,8 +53,8 @@ def ends(times: list[float]) -> tuple[float, float]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arm", default="sarcos5")
-    ap.add_argument("--poses", type=int, default=3000)
-    ap.add_argument("--chunk", type=int, default=10)
+    ap.add_argument("--poses", type=positive_int, default=3000)
+    ap.add_argument("--chunk", type=positive_int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     if args.poses < 10 * args.chunk:
@@ -82,4 +83,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

@@ -106,6 +106,8 @@ def _int_list(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}")
     if len(values) < 2 or min(values) < 1:
         raise argparse.ArgumentTypeError("need at least two scales, each 1 or more")
+    if any(b <= a for a, b in zip(values, values[1:])):
+        raise argparse.ArgumentTypeError(f"scales must increase, got {text!r}")
     return values
 
 
@@ -115,7 +117,9 @@ def main(argv=None) -> int:
                     help=f"comma-separated subset of {', '.join(CASES)}")
     ap.add_argument("--scales", type=_int_list, default=[1, 2, 4, 8],
                     help="size multipliers (default 1,2,4,8)")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timings per size, the fastest kept (default 3: a loaded machine's "
+                         "noise otherwise reads as growth)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]

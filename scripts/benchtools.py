@@ -38,3 +38,20 @@ def growth_text(sizes, values) -> tuple[str, bool]:
     ok = max(whole, last) <= LINEAR_EXPONENT
     return (f"{'linear' if ok else 'NOT linear'} (N^{whole:.2f} overall, N^{last:.2f} the "
             f"last step)"), ok
+
+
+def run_script(main) -> int:
+    """``main()``'s exit status; a probcal error (a bad arm name, dataset or option value)
+    is one line on stderr and exit 2, as on the probcal command line."""
+    import sys
+    from pathlib import Path
+
+    from probcal.errors import ProbcalError
+    try:
+        return int(main() or 0)
+    except ProbcalError as e:
+        print(f"{Path(sys.argv[0]).name}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{Path(sys.argv[0]).name}: interrupted", file=sys.stderr)
+        return 130

@@ -238,6 +238,12 @@ def plot(df, table, params, out: Path) -> list[Path]:
     return files
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
+    from probcal.commands.args import positive_int as check
+    return check(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=parse_seed_arg, default=list(range(100)),
@@ -245,7 +251,7 @@ def main(argv=None) -> int:
     ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml")
     ap.add_argument("--methods", default="open-loop,cpa,jmm",
                     help="comma-separated; each alone, and all fused when more than one")
-    ap.add_argument("--poses", type=int, default=250, help="open-loop poses per seed")
+    ap.add_argument("--poses", type=positive_int, default=250, help="open-loop poses per seed")
     ap.add_argument("--out", type=Path, default=Path("out/consistency"))
     ap.add_argument("--workers", type=int, default=None,
                     help="Dask worker processes (default: one per CPU; 0: this process)")
@@ -295,4 +301,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

@@ -81,10 +81,16 @@ def simulate(seed: int, poses: int, sigma: float) -> Dataset:
     return Dataset(ARM, Frames(), sensors, poses=pd.DataFrame(rows))
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
+    from probcal.commands.args import positive_int as check
+    return check(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, default=40)
-    ap.add_argument("--poses", type=int, default=60)
+    ap.add_argument("--seeds", type=positive_int, default=40)
+    ap.add_argument("--poses", type=positive_int, default=60)
     ap.add_argument("--sigma-um", type=float, default=50.0, help="tracker noise (um)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.poses < 10 or not args.sigma_um > 0:
@@ -119,4 +125,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

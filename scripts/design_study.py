@@ -49,10 +49,10 @@ def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--arm", default="sarcos5")
     p.add_argument("--poses", default="15,30", help="comma-separated K values")
-    p.add_argument("--seeds", type=int, default=6)
-    p.add_argument("--candidates", type=int, default=1000)
-    p.add_argument("--random-sets", type=int, default=3)
-    p.add_argument("--repeats", type=int, default=2, help="noise draws per designed set")
+    p.add_argument("--seeds", type=positive_int, default=6)
+    p.add_argument("--candidates", type=positive_int, default=1000)
+    p.add_argument("--random-sets", type=positive_int, default=3)
+    p.add_argument("--repeats", type=positive_int, default=2, help="noise draws per designed set")
     p.add_argument("--selections", default=DEFAULT_SELECTIONS,
                    help="comma-separated INDEX:METHOD (default: %(default)s)")
     a = p.parse_args(argv)
@@ -65,6 +65,12 @@ def parse_args(argv):
         if len(sel) != 2 or sel[0] not in INDICES or sel[1] not in ("greedy", "exchange"):
             p.error(f"--selections: bad entry {':'.join(sel)!r}")
     return a
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
+    from probcal.commands.args import positive_int as check
+    return check(text)
 
 
 def main(argv=None) -> int:
@@ -111,4 +117,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

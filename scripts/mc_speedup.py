@@ -45,15 +45,21 @@ def _counts(text: str) -> list[int]:
     return values
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
+    from probcal.commands.args import positive_int as check
+    return check(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=int, default=1000)
+    ap.add_argument("--trials", type=positive_int, default=1000)
     ap.add_argument("--workers", type=_counts, default=[1, 2], help="e.g. 1,2")
     ap.add_argument("--arm", default="sarcos5")
     ap.add_argument("--methods", default="open-loop")
-    ap.add_argument("--poses", type=int, default=100)
-    ap.add_argument("--chunk", type=int, default=None, help="trials per task (default: auto)")
-    ap.add_argument("--repeats", type=int, default=1,
+    ap.add_argument("--poses", type=positive_int, default=100)
+    ap.add_argument("--chunk", type=positive_int, default=None, help="trials per task (default: auto)")
+    ap.add_argument("--repeats", type=positive_int, default=1,
                     help="runs per worker count, interleaved; the best is reported")
     ap.add_argument("--out", help="keep the batch folders here (default: a temporary folder)")
     args = ap.parse_args(argv)
@@ -102,6 +108,9 @@ def main(argv=None) -> int:
         for cluster, client in clusters.values():
             client.close()
             cluster.close()
+        if tmp and (sys.exc_info()[0] is not None):       # failed: the folder goes too
+            import shutil
+            shutil.rmtree(tmp, ignore_errors=True)
     for n in args.workers:
         best = min(times[n])
         ok = int((summaries[n]["status"] == "ok").sum())
@@ -130,4 +139,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

@@ -36,6 +36,7 @@ from probcal.design import (candidate_configurations, measure_configurations,  #
 from probcal.online import run_online  # noqa: E402
 from probcal.plots import save_png_atomic  # noqa: E402
 from probcal.simulate.experiment import simulate  # noqa: E402
+from probcal.commands.args import positive_int  # noqa: E402
 
 COLORS = {"isam2": "tab:blue", "ekf": "tab:orange"}
 STYLE = {"isam2": {"lw": 2.0, "ls": "-"}, "ekf": {"lw": 1.0, "ls": "--"}}
@@ -68,8 +69,8 @@ def changed_stream(arm, a):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--arm", default="sarcos5")
-    p.add_argument("--poses", type=int, default=300)
-    p.add_argument("--chunk", type=int, default=10)
+    p.add_argument("--poses", type=positive_int, default=300)
+    p.add_argument("--chunk", type=positive_int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--change-joint", default="j3")
     p.add_argument("--change-deg", type=float, default=0.5)
@@ -138,4 +139,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

@@ -324,7 +324,7 @@ def honesty(result: Path, work: Path, plot: Path | None) -> str:
                              f"{100 * m[3]:>5.0f}%{'':<12} "
                              f"{100 * ax['x'][1]:>5.0f}% {100 * ax['y'][1]:>5.0f}% "
                              f"{100 * ax['z'][1]:>5.0f}%")
-    lines.append("  (honest: 68 / 95 / 99.7 %; 'pred. sigma' is sqrt(mean trace C), the "
+    lines.append("  (a right covariance: 68 / 95 / 99.7 %; 'pred. sigma' is sqrt(mean trace C), the "
                  "predicted RMS error norm)")
     if plot is not None:
         pr.plot_coverage(tables, plot, title=f"TIAGo p1, {result.name}, covariance "
@@ -372,7 +372,9 @@ def main(argv=None) -> int:
                 print(f"  {'  its arm.yaml + frames.yaml alone (no deflection.yaml)':<58} "
                       f"{'':>3} " + " ".join(f"{v:>6.2f}" for v in alone))
         print("\nper posture group, norm RMSE of p1 (mm): repeated / new / out of range "
-              "(FIGAROH full_params: 2.34/2.84/5.31, 2.03/2.75/5.01, 1.91/2.64/3.77)")
+              "(FIGAROH full_params, its parameter set refitted in plain numpy, which "
+              "reproduces its published per-session numbers: 2.34/2.84/5.31, 2.03/2.75/5.01, "
+              "1.91/2.64/3.77; docs/tiago.md)")
         print(f"  {'model':<58} {'validation':>17} {'confirm-1403':>17} {'confirm-1504':>17}")
         for r in runs:
             gs = group_scores(r["path"])

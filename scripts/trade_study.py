@@ -216,13 +216,19 @@ def plot(summary, out: Path) -> list[Path]:
     return files
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1."""
+    from probcal.commands.args import positive_int as check
+    return check(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml")
-    ap.add_argument("--seeds", type=int, default=8, help="seeds 0..N-1 per point (default 8)")
-    ap.add_argument("--poses", type=int, default=250,
+    ap.add_argument("--seeds", type=positive_int, default=8, help="seeds 0..N-1 per point (default 8)")
+    ap.add_argument("--poses", type=positive_int, default=250,
                     help="open-loop poses away from the poses sweep (default 250)")
-    ap.add_argument("--crb-points", type=int, default=9,
+    ap.add_argument("--crb-points", type=positive_int, default=9,
                     help="points of the finer Cramer-Rao grid per sweep (0: none)")
     ap.add_argument("--out", type=Path, default=Path("out/trade_study"))
     ap.add_argument("--workers", type=int, default=None,
@@ -279,4 +285,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from benchtools import run_script
+    sys.exit(run_script(main))

@@ -329,7 +329,7 @@ def test_inputs_are_never_overwritten_and_plans_are_read_in_the_arms_units(resul
     assert main(["compare", str(results["A"]), str(results["B"]), "--postures",
                  str(tmp_path / "plan-deg.csv")]) == 2
     err = capsys.readouterr().err
-    assert "outside its limits" in err and "read in the arm's units" in err
+    assert "outside the limits" in err and "read in the arm's units" in err
 
 
 def test_python_dash_m_probcal_is_the_command():

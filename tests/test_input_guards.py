@@ -124,11 +124,15 @@ def test_a_batch_whose_summary_is_a_folder(folders, tmp_path, capsys):
 def test_a_full_standard_output_is_one_line():
     import subprocess
     import sys
-    with open("/dev/full", "w") as full:
-        done = subprocess.run([sys.executable, "-m", "probcal", "arms", "puma560"],
-                              stdout=full, stderr=subprocess.PIPE, text=True, timeout=120)
-    assert done.returncode == 2
-    assert done.stderr.strip().count("\n") == 0 and "No space left" in done.stderr
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    for buffered in (True, False):              # the flush at the end, or a print itself
+        with open("/dev/full", "w") as full:
+            done = subprocess.run([sys.executable, "-m", "probcal", "arms", "puma560"],
+                                  stdout=full, stderr=subprocess.PIPE, text=True,
+                                  timeout=120,
+                                  env=env if buffered else {**env, "PYTHONUNBUFFERED": "1"})
+        assert done.returncode == 2
+        assert done.stderr.strip().count("\n") == 0 and "No space left" in done.stderr
 
 
 def test_predictive_cv_without_degrees_of_freedom_is_refused(tmp_path, capsys):
@@ -172,7 +176,7 @@ def test_a_plan_just_past_a_limit_is_predicted_one_far_past_it_refused(folders, 
     q[0, 0] = lim[0, 1] + 0.2 * (lim[0, 1] - lim[0, 0])   # a wrong unit, more likely
     write_configurations(tmp_path / "far.csv", arm, q)
     assert run(["predict", str(folders / "R"), str(tmp_path / "far.csv")]) == 2
-    one_line_error(capsys, "outside its limits")
+    one_line_error(capsys, "outside the limits")
 
 
 def test_batch_options_are_checked_as_calibrate_checks_them(folders, tmp_path, capsys):
@@ -207,7 +211,7 @@ def test_a_written_nan_is_a_missing_value_to_import(tmp_path, capsys):
     assert "dropped 1 marker reading" in capsys.readouterr().out
 
 
-def test_to_urdf_refuses_a_chain_the_result_was_not_converted_from(tmp_path, capsys):
+def test_to_urdf_notes_a_chain_the_result_was_not_converted_from(tmp_path, capsys):
     from pathlib import Path
     urdf = Path(__file__).resolve().parents[1] / "datasets" / "tiago" / "tiago.urdf"
     arm = tmp_path / "arm.yaml"
@@ -219,12 +223,13 @@ def test_to_urdf_refuses_a_chain_the_result_was_not_converted_from(tmp_path, cap
                  "--quiet"]) == 0
     capsys.readouterr()
     assert run(["model", "to-urdf", str(tmp_path / "R"), "--urdf", str(urdf), "--base",
-                "base_footprint", "--tip", "arm_7_link", "--out", str(tmp_path / "x.urdf")]) == 2
-    one_line_error(capsys, "nominal arm_7_joint.d", "that from-urdf converted")
-    assert not (tmp_path / "x.urdf").exists()
+                "base_footprint", "--tip", "arm_7_link", "--out", str(tmp_path / "x.urdf")]) == 0
+    err = capsys.readouterr().err
+    assert "note: RESULT's nominal arm_7_joint.d" in err and "another URDF, --base or --tip" in err
     assert run(["model", "to-urdf", str(tmp_path / "R"), "--urdf", str(urdf), "--base",
                 "base_footprint", "--tip", "wrist_ft_tool_link", "--out",
-                str(tmp_path / "x.urdf")]) == 0
+                str(tmp_path / "y.urdf")]) == 0
+    assert "RESULT's nominal" not in capsys.readouterr().err
 
 
 SCARA = """name: scara

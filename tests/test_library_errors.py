@@ -1,15 +1,22 @@
 """Natural mistakes of a Python caller get a one-line ProbcalError naming what is wrong,
 or are understood (a folder path for a loaded dataset, a comma-separated methods string),
 never a traceback from deep inside numpy, pandas or the package."""
+from dataclasses import replace
+
 import matplotlib
+import numpy as np
 import pytest
+
+from probcal import selection
 
 from probcal.arms import builtin_arm
 from probcal.batch import batch_calibrate, batch_simulate
 from probcal.calibration import calibrate
 from probcal.dataset import write
+from probcal.design import write_configurations
 from probcal.errors import ProbcalError
 from probcal.evaluation import evaluate
+from probcal.online import run_online
 from probcal.results import write_result
 from probcal.simulate import simulate
 
@@ -53,13 +60,45 @@ def test_paths_and_strings_are_understood(folders):
      "unknown robust kernel 'x'"),
     (lambda ds, root: batch_calibrate([root / "D"], root / "B1", robust="x"),
      "unknown robust kernel 'x'"),
+    # an in-memory dataset is checked as a loaded one is (twelfth session's audit)
+    (lambda ds, root: calibrate(replace(ds, poses=ds.poses.assign(x=np.nan))),
+     "the poses table in memory): x is 'nan' at row 0"),
+    (lambda ds, root: calibrate(replace(ds, poses=ds.poses.drop(columns="j3"))),
+     "missing columns j3"),
+    (lambda ds, root: calibrate(replace(ds, poses=ds.poses.iloc[:0])), "has no rows"),
+    (lambda ds, root: calibrate(replace(ds, sensors=None)), "sensors is NoneType"),
+    (lambda ds, root: calibrate(ds, max_iterations=-1), "max_iterations must be"),
+    (lambda ds, root: calibrate(ds, dh_prior_sigma=[1e-3]), "dh_prior_sigma must be"),
+    (lambda ds, root: calibrate(ds, hold=[True]), "hold must be a (20,) mask"),
+    (lambda ds, root: calibrate(ds, start="R"), "start must be a probcal.solve.Result"),
+    (lambda ds, root: calibrate(ds, deflection="j2", gravity=[0, 0, 0]),
+     "gravity must be a finite, non-zero 3-vector"),
+    (lambda ds, root: write(replace(ds, poses=ds.poses.assign(y=np.inf)), root / "W"),
+     "cannot write: y is not a finite number"),
+    (lambda ds, root: write_configurations(root / "D" / "poses.csv", ds.arm,
+                                           ds.poses[ds.arm.joint_names].to_numpy()),
+     "would overwrite the poses.csv"),
+    (lambda ds, root: selection.predictive_variance_factor(
+        simulate("puma560", "open-loop", poses=10), calibrate(ds)), "not the result's arm"),
 ])
 def test_mistakes_are_one_line_errors(folders, call, phrase):
     root, ds = folders
     with pytest.raises(ProbcalError) as e:
         call(ds, root)
     assert phrase in str(e.value) and "\n" not in str(e.value)
-    assert not any((root / f"{n}").exists() for n in ("M1", "M2", "B1"))   # nothing written
+    assert not any((root / f"{n}").exists() for n in ("M1", "M2", "B1", "W"))   # none written
+
+
+def test_paths_are_datasets_to_selection_and_online_and_one_name_is_one_joint(folders):
+    root, ds = folders
+    sel = selection.select_model(str(root / "D"), ["open-loop"], folds=3,
+                                 rungs=("frames", "offsets"))
+    assert sel.chosen.rung in ("frames", "offsets")
+    est = run_online(root / "D", "ekf", chunk=10, warmup=10)
+    assert est.estimate()[0] is not None
+    one = calibrate(ds, "open-loop", deflection="j2")       # a name, not its letters
+    assert one.deflection.names(ds.arm) == ["deflection.j2.compliance",
+                                            "deflection.j2.backlash"]
 
 
 def test_one_dataset_folder_as_a_string_is_one_dataset(folders, tmp_path):

@@ -95,7 +95,8 @@ def test_full_model_fits_the_tilted_torso(work):
     assert fit["reidentified"] == ["arm_1_joint.theta_offset"]
     train = bench.score(res)[0]
     assert train <= FULL[0], train
-    assert fit["seconds"]["total"] < 1.0          # FIGAROH's full model: ~1 s
+    # (its solve time, against FIGAROH's ~1 s, is printed by scripts/tiago_benchmark.py:
+    # no test asserts an absolute time on a shared machine)
 
 
 def test_auto_model_chosen_on_validation(work):

@@ -58,7 +58,7 @@ def parameter_errors(true_arm: Arm, estimated_arm: Arm, determined=None) -> pd.D
 
     ``determined``: the parameters a method estimates (None: all; an iterable of names
     like ``j2.a``, where names of frames such as ``tracker.t.x`` are skipped; or a
-    FORMAT.md parameters table, whose ``identifiable`` rows are used).
+    docs/format.md parameters table, whose ``identifiable`` rows are used).
     Angle errors are wrapped to (-pi, pi].
     """
     if true_arm.param_names != estimated_arm.param_names:

@@ -305,7 +305,9 @@ def plot_coverage(tables: dict, path, title: str = "") -> Path:
 
 @dataclass
 class ResultModel:
-    """What prediction needs from a result folder (SI): arm, frames, covariance, fit."""
+    """What prediction needs from a result folder: arm, frames and covariance in SI;
+    ``fit`` as fit.yaml holds it, in the result's units (``joint_ranges``,
+    ``joint_noise``, ``joint_sigma``; an in-memory Result's ``fit`` has the first two in SI)."""
 
     arm: object
     trackers: dict

@@ -273,7 +273,7 @@ class JMMResult:
     """The closed-form JMM calibration (SI).
 
     ``arm``: DH model from the axes; ``sensor2base``: pose of the F/T sensor frame F in
-    frame 0 (FORMAT.md's ``ft_sensor``); ``sensor2last``: F in the last link frame n at
+    frame 0 (docs/format.md's ``ft_sensor``); ``sensor2last``: F in the last link frame n at
     the clamped configuration ``q``; ``fit``: the measured Jacobian; ``axes`` and ``lines``:
     the joint axes in F.
     """

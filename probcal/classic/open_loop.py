@@ -336,7 +336,7 @@ class OpenLoopResult:
     ft_sensor = None
 
     def parameter_table(self, posterior: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
-        """FORMAT.md ``parameters`` and ``covariance`` tables (SI, rad), frames as xyz + rpy.
+        """docs/format.md ``parameters`` and ``covariance`` tables (SI, rad), frames as xyz + rpy.
 
         Rows: every DH parameter, then ``tracker.<t>.x|y|z|roll|pitch|yaw`` and
         ``marker.<m>.x|y|z`` (plus roll|pitch|yaw for a pose marker). The frames'

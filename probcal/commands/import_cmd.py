@@ -1,4 +1,4 @@
-"""``probcal import``: turn measurements in other layouts into a FORMAT.md dataset."""
+"""``probcal import``: turn measurements in other layouts into a docs/format.md dataset."""
 from __future__ import annotations
 
 import sys

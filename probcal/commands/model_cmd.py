@@ -2,6 +2,7 @@
 calibrated arm back into the URDF's joint origins)."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -220,28 +221,32 @@ def _load_arm_and_frames(path: Path):
         raise DatasetError(path, str(e)) from None
 
 
-def _check_converted_from(parameters, arm, chain, result: Path) -> None:
-    """A result's nominal (parameters.csv; ``arm`` its calibrated model) is the arm
-    ``chain`` converts to, or a ProbcalError: the calibration would be written onto
-    another robot's origins."""
+def _check_converted_from(parameters, arm, chain, result: Path) -> str | None:
+    """Whether a result's nominal (parameters.csv; ``arm`` its calibrated model) is the
+    arm ``chain`` converts to: another parametrization is a ProbcalError; other values a
+    note (the export is right for a nominal corrected after from-urdf, wrong for a
+    result of another URDF or chain); None when they agree or there is no nominal."""
     if parameters is None or arm.joint_names != chain.arm.joint_names:
-        return          # an arm.yaml (no nominal), or other joints: said where they meet
+        return None     # an arm.yaml (no nominal), or other joints: said where they meet
     units = arm.units
     nominal = dict(zip(parameters["name"], parameters["nominal"]))
     converted = chain.arm
+    missing = [n for n in converted.param_names if n not in nominal]
+    if missing:
+        raise ProbcalError(result / "parameters.csv",
+                           f"RESULT's arm is parametrized otherwise than this URDF chain "
+                           f"converts ({missing[0]} is not one of its parameters: Hayati "
+                           f"links on parallel axes, or not): give --no-hayati exactly when "
+                           f"from-urdf had it")
     for name, value, kind in zip(converted.param_names, converted.params,
                                  converted.param_kinds):
-        if name not in nominal:
-            raise ProbcalError(result / "parameters.csv", f"has no {name}: RESULT was not "
-                                                          f"calibrated from this URDF chain "
-                                                          f"({chain.base} -> {chain.tip})")
         tol = 1e-6 * (1.0 if kind == "angle" else max(1.0, np.abs(converted.params).max()))
         if abs(float(nominal[name]) * units.scale(kind) - value) > tol:
-            raise ProbcalError(result / "parameters.csv",
-                               f"nominal {name} is {nominal[name]:.6g} {units.name(kind)}, "
-                               f"but this URDF chain ({chain.base} -> {chain.tip}) gives "
-                               f"{value / units.scale(kind):.6g}: give the URDF, --base, "
-                               f"--tip (and --no-hayati) that from-urdf converted")
+            return (f"RESULT's nominal {name} is {nominal[name]:.6g} {units.name(kind)}, but "
+                    f"this URDF chain ({chain.base} -> {chain.tip}) converts to "
+                    f"{value / units.scale(kind):.6g}: right if the nominal was corrected "
+                    f"after from-urdf, wrong if RESULT is of another URDF, --base or --tip")
+    return None
 
 
 def run_to_urdf(args) -> int:
@@ -258,7 +263,7 @@ def run_to_urdf(args) -> int:
     model = read_urdf(urdf)
     base = args.base or model.root
     chain = urdf_chain(model, base, args.tip, units=units, hayati=not args.no_hayati)
-    _check_converted_from(parameters, arm, chain, result)
+    differs = _check_converted_from(parameters, arm, chain, result)
     make_parent(out)
     cal = write_calibrated_urdf(urdf, chain, arm, out)
     L, A = units.length_scale, units.angle_scale
@@ -301,4 +306,6 @@ def run_to_urdf(args) -> int:
                  "applied to the joint readings")
         print(f"note: the result's joint deflection ({joints}; deflection.yaml) has no URDF "
               f"form: this URDF is {rigid} (docs/deflection.md)")
+    if differs:
+        print(f"note: {differs}", file=sys.stderr)
     return 0

@@ -1,4 +1,4 @@
-"""``probcal simulate``: write a synthetic FORMAT.md dataset with its truth."""
+"""``probcal simulate``: write a synthetic docs/format.md dataset with its truth."""
 from __future__ import annotations
 
 import argparse

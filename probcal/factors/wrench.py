@@ -1,7 +1,7 @@
 """Static-wrench factor (Jacobian measurement method).
 
 At one clamped configuration q0, trial i satisfies ``tau_i = J_F(q0)^T w_i + c``
-(FORMAT.md): ``w_i = [f; m]`` is the wrench the endpoint exerts on the sensor, resolved in
+(docs/format.md): ``w_i = [f; m]`` is the wrench the endpoint exerts on the sensor, resolved in
 sensor frame F about F's origin; ``c`` the constant gravity/bias torques. Computed in
 frame 0: with the spatial joint twists ``xi_j = (omega_j, v0_j)`` and the wrench moved to
 frame 0's origin, ``f0 = R_F f``, ``m0 = R_F m + o_F x f0``, the j-th torque is

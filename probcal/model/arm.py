@@ -1,6 +1,6 @@
 """Serial arm models: standard DH and Hayati links, revolute and prismatic joints.
 
-Conventions (FORMAT.md):
+Conventions (docs/format.md):
 - Standard DH link ``A_j = Rz(theta_j) Tz(d_j) Tx(a_j) Rx(alpha_j)``; joint j moves about
   (or along) z_{j-1}. Revolute: ``theta_j = q_j + theta_offset_j``, ``d_j = d``.
   Prismatic: ``d_j = q_j + d``, ``theta_j = theta_offset_j``.
@@ -167,7 +167,7 @@ class Arm:
                 out.append((0.0, 0.5) if j.is_prismatic else (-np.pi, np.pi))
         return np.array(out, dtype=float)
 
-    # --- conversion to and from the FORMAT.md mapping --------------------------------
+    # --- conversion to and from the docs/format.md mapping --------------------------------
     @classmethod
     def from_dict(cls, data: dict) -> "Arm":
         """Read the ``arm.yaml`` mapping (in its own units) into an SI model.

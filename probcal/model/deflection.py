@@ -241,7 +241,7 @@ def deflection_joints(arm: Arm, names, file=None, what: str = "--deflection") ->
     name the option ``what``."""
     from probcal.errors import CalibrationError
     out = []
-    for name in names:
+    for name in [names] if isinstance(names, str) else names:     # one name, or several
         if name not in arm.joint_names:
             raise CalibrationError(file, f"{what} names {name!r}, not a joint of "
                                          f"{arm.name} ({', '.join(arm.joint_names)})")
@@ -254,7 +254,7 @@ def deflection_joints(arm: Arm, names, file=None, what: str = "--deflection") ->
 
 
 def corrected_poses(deflection, arm: Arm, poses):
-    """A poses table (FORMAT.md columns) with its joint readings replaced by the link
+    """A poses table (docs/format.md columns) with its joint readings replaced by the link
     angles of ``deflection`` (the table itself when ``deflection`` is None)."""
     if deflection is None:
         return poses

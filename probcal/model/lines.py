@@ -6,7 +6,7 @@ position in space does not change the arm's motion. :func:`arm_to_lines` gives t
 of an arm at a configuration; :func:`lines_to_arm` builds DH frames from measured axes
 (circle point analysis, the Jacobian measurement method, URDF import).
 
-Conventions (FORMAT.md, :mod:`probcal.model.arm`): joint j moves about or along ``z_{j-1}``
+Conventions (docs/format.md, :mod:`probcal.model.arm`): joint j moves about or along ``z_{j-1}``
 of DH frame j-1, ``A_j = Rz(theta_j) Tz(d_j) Tx(a_j) Rx(alpha_j)`` (standard DH) or
 ``A_j = Rz(theta_j) Tx(a_j) Rx(alpha_j) Ry(beta_j)`` (Hayati). Lines are oriented: the
 direction is the joint's positive sense, so ``z_{j-1} = +u_j``. ``A2B`` is the pose of

@@ -357,9 +357,13 @@ class ReportFiles:
 
 def write_report(result_dir, out, dataset_dir=None, png_dir=None,
                  progress: Progress = None) -> ReportFiles:
-    """Write the report page ``out`` (and each figure as ``png_dir/<name>.png``)."""
+    """Write the report page ``out`` (and each figure as ``png_dir/<name>.png``); never
+    over a dataset's or result's own files (a DatasetError)."""
+    from probcal.dataset import check_output_file
     from probcal.report.figures import draw_all
     from probcal.report.html import render
+
+    check_output_file(out, "the report")
 
     data = collect(result_dir, dataset_dir, progress=progress)
     figures = draw_all(data, progress=progress)

@@ -2,7 +2,7 @@
 
 Sweep j moves joint j over the central ``sweep_range`` (default 80 %) of its limits in
 ``points`` evenly spaced steps, every other joint held at its home value. The stationary
-joints are read once per sweep (one noise draw, constant over the sweep: FORMAT.md's
+joints are read once per sweep (one noise draw, constant over the sweep: docs/format.md's
 "only the swept joint's reading changes"); the swept joint is read at every point. With a
 ``deflection`` model the stationary joints' TRUE values also move, by
 ``deflection.measure(dtau)`` where ``dtau`` is the change of their gravity torque from

@@ -18,7 +18,7 @@ The nominal ``frames.yaml`` holds rough guesses (``nominal_frames="rough"``: tra
 within ~5 cm and 3 deg, markers and the clamp within ~5 mm and 3 deg, the F/T frame
 placed by the NOMINAL arm at the read clamped configuration) or nothing
 (``nominal_frames="none"``). Without ``orientation`` the markers are point markers
-(identity rotation, written without ``rpy``). FORMAT.md's ``c`` of ``wrenches.csv`` is not
+(identity rotation, written without ``rpy``). docs/format.md's ``c`` of ``wrenches.csv`` is not
 written anywhere: it is the gravity model's torques plus the torque sensors' offsets, and
 a reader estimates it (e.g. as the mean of ``tau - J_F^T w`` over the rows).
 
@@ -141,7 +141,7 @@ def parse_methods(methods) -> list[str]:
 
 def simulate(arm: Arm, methods=METHODS, profile: str = "ideal", seed: int = 0,
              **options) -> Dataset:
-    """A synthetic FORMAT.md dataset of ``methods`` on ``arm`` (the nominal model).
+    """A synthetic docs/format.md dataset of ``methods`` on ``arm`` (the nominal model).
 
     ``profile``: one of ``PROFILES`` (:mod:`probcal.simulate.profiles`); ``options``: the
     fields of :class:`Options`, over the profile's ``PROFILE_DEFAULTS`` (e.g. sarcos1993's

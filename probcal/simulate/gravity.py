@@ -4,7 +4,7 @@ Each link k (k = 1..n) is a point mass ``m_k`` at the origin of its DH frame k; 
 acts along -z of frame 0 with ``G = 9.81 m/s^2``. The holding torque of joint j is the
 projection of the weights beyond it: ``tau_j = sum_{k >= j} (z_{j-1} x (o_k - o_{j-1})) .
 (m_k G e_z)`` for a revolute joint and ``z_{j-1} . (sum_{k >= j} m_k G e_z)`` for a
-prismatic one (N m, N). This is FORMAT.md's ``c`` (before sensor offsets) in
+prismatic one (N m, N). This is docs/format.md's ``c`` (before sensor offsets) in
 ``tau = J_F^T w + c``.
 """
 from __future__ import annotations

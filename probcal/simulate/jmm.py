@@ -4,7 +4,7 @@ One clamped configuration ``q0``, the best-conditioned of random candidates (the
 search by simulation) by the length-scaled Jacobian at the clamp. Frame F (the sensor)
 sits at ``sensor2base = T_0n(q0) @ ft2last``. Trial k applies ``+T_j`` or ``-T_j`` on one
 driven joint j (the others add nothing) on top of the gravity torques ``c`` (see
-:mod:`probcal.simulate.gravity`), and every row satisfies FORMAT.md's
+:mod:`probcal.simulate.gravity`), and every row satisfies docs/format.md's
 ``tau = J_F(q0)^T w + c``:
 - n <= 6: all joints are driven; ``w = pinv(J_F^T) (tau - c)`` (J_F^T has full row rank, so
   any tau is reachable) plus, for n < 6, an optional constant fixture preload in

@@ -1,4 +1,4 @@
-"""Tracker observations of markers on the last link, and their FORMAT.md table.
+"""Tracker observations of markers on the last link, and their docs/format.md table.
 
 A marker's true pose in the tracker frame is ``base2tracker @ T_0n(q) @ marker2last``;
 its position (and orientation, as a scalar-first quaternion) goes through the tracker's
