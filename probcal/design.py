@@ -117,12 +117,17 @@ def select_poses(blocks: np.ndarray, K: int, index: str = "O1", method: str = "g
         M += info[c]
     if not _full_rank(M):
         lam, V = np.linalg.eigh(M)
+        ratio = lam[0] / max(lam[-1], 1e-300)
+        hopeless = ratio < 1e-12                   # round-off: no pose can determine it
+        how = "no pose of this arm determines" if hopeless else \
+            "these candidates hardly determine"
         weakest = "" if names is None else (
-            f": the weakest direction (relative eigenvalue {lam[0] / lam[-1]:.2g}) is mostly "
-            f"{' and '.join(np.asarray(names)[np.argsort(-np.abs(V[:, 0]))[:2]])}, which no "
-            f"pose of this arm may determine well (a nearly singular geometry)")
+            f": the weakest direction (relative eigenvalue {ratio:.2g}) is mostly "
+            f"{' and '.join(np.asarray(names)[np.argsort(-np.abs(V[:, 0]))[:2]])}, which {how}")
+        advice = ("design cannot choose poses for it (calibrate holds such parameters at "
+                  "nominal)" if hopeless else "more candidates or poses may help")
         raise ProbcalError(file, f"no {K} of the {N} candidates determine all {L} "
-                                 f"parameters{weakest}; more candidates or poses may help")
+                                 f"parameters{weakest}; {advice}")
     if method == "exchange":
         chosen = _exchange(blocks, info, chosen, index, ridge_I, tol, max_swaps)
     return np.array(chosen, dtype=int)

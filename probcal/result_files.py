@@ -193,6 +193,11 @@ def _check_positive_semidefinite(C: np.ndarray, names, file) -> None:
     or cut to few digits may not)."""
     d = np.sqrt(np.clip(np.diag(C), 0.0, None))
     live = d > 0
+    dead = ~live & (np.abs(C).max(axis=1) > 0)
+    if dead.any():
+        i = int(np.argmax(dead))
+        raise DatasetError(file, f"not a covariance: {names[i]} has zero variance but a "
+                                 f"non-zero covariance with another parameter")
     if live.sum() < 2:
         return
     R = C[np.ix_(live, live)] / np.outer(d[live], d[live])

@@ -75,7 +75,7 @@ def run(args) -> int:
             raise ProbcalError(None, f"{option} must be positive, got {text}")
         low, high = ds.SIGMA_BOUNDS[kind]
         if not low <= value <= high:
-            raise ProbcalError(None, f"{option} {text} is not a plausible sigma (at most "
+            raise ProbcalError(None, f"{option} {text} is not a plausible sigma ({low:g} to "
                                      f"{high:g} {'m' if kind == 'length' else 'rad'}): a "
                                      f"wrong unit?")
         return value

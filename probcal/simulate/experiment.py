@@ -89,7 +89,9 @@ class Options:
         need(self.poses >= 1, f"poses must be at least 1, got {self.poses}")
         need(self.markers >= 1, f"markers must be at least 1, got {self.markers}")
         need(self.cpa_points >= 3, f"cpa_points must be at least 3, got {self.cpa_points}")
-        need(0.0 < self.cpa_range <= 1.0, f"cpa_range must be in (0, 1], got {self.cpa_range}")
+        need(isinstance(self.cpa_range, (int, float, np.integer, np.floating))
+             and not isinstance(self.cpa_range, bool) and 0.0 < self.cpa_range <= 1.0,
+             f"cpa_range must be in (0, 1], got {self.cpa_range!r}")
         need(self.jmm_repeats >= 1, f"jmm_repeats must be at least 1, got {self.jmm_repeats}")
         for name in ("cpa_range", "jmm_torque", "jmm_force", "preload", "link_mass",
                      "length_sigma", "angle_sigma", "offset_sigma"):
