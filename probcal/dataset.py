@@ -1012,12 +1012,10 @@ def _file_table(df: pd.DataFrame, kind: str, arm: Arm, file) -> pd.DataFrame:
                 out[c] = kind
     for c, s in _scales(kind, arm).items():
         out[c] = out[c].to_numpy(dtype=float) / s
-    numeric = [c for c in required if c not in ID_COLUMNS[kind]]
-    bad = ~np.isfinite(out[numeric].to_numpy(dtype=float))
-    if bad.any():
-        i, j = map(int, np.argwhere(bad)[0])
-        raise DatasetError(file, f"cannot write: {numeric[j]} is not a finite number at row "
-                                 f"{i} (load would refuse the file)")
+    _, hit = numeric_values(out, [c for c in required if c not in ID_COLUMNS[kind]])
+    if hit is not None:
+        raise DatasetError(file, f"cannot write: {hit[1]} is not a finite number at row "
+                                 f"{hit[0]} (load would refuse the file)")
     known = _canonical(kind, arm, quat)
     return out[known + [c for c in out.columns if c not in known]]
 
@@ -1108,6 +1106,8 @@ def numeric_values(table: pd.DataFrame, columns) -> tuple[np.ndarray, tuple | No
 
 def load(path: str | Path) -> Dataset:
     """Read and validate the dataset folder ``path``; everything returned is SI."""
+    if not isinstance(path, (str, Path)):
+        raise DatasetError(None, f"a dataset folder path is needed, got {type(path).__name__}")
     root = Path(path)
     if not root.exists():
         raise DatasetError(root, "dataset folder does not exist")
@@ -1179,6 +1179,8 @@ def write(dataset: Dataset, path: str | Path) -> None:
     The folder is built next to ``path`` and moved into place when complete; an
     existing dataset folder at ``path`` is replaced only then.
     """
+    if not isinstance(dataset, Dataset):
+        raise DatasetError(path, f"write needs a Dataset, got {type(dataset).__name__}")
     path = Path(path)
     arm, units = dataset.arm, dataset.arm.units
     tables = {k: _file_table(getattr(dataset, k), k, arm, path / f"{k}.csv")

@@ -50,6 +50,9 @@ METHODS = ("greedy", "exchange")
 def candidate_configurations(arm: Arm, count: int, rng: np.random.Generator,
                              shrink: float = 0.1) -> np.ndarray:
     """(count, n) configurations uniform over the arm's limits shrunk by ``shrink``."""
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ProbcalError(None, f"count (--candidates) must be an integer of at least 1, got "
+                                 f"{count!r}")
     return random_configurations(arm.limits(), count, rng, shrink)
 
 

@@ -90,6 +90,12 @@ def fit_summary(result: Result, units: Units) -> dict:
 
 def write_result(result: Result, path: str | Path, units: Units | None = None) -> Path:
     """Write the result folder atomically in ``units`` (default: the nominal arm's)."""
+    if not isinstance(result, Result):
+        raise DatasetError(path, f"write_result needs a probcal.solve.Result, got "
+                                 f"{type(result).__name__}")
+    if units is not None and not isinstance(units, Units):
+        raise DatasetError(path, f"units must be a probcal.units.Units (e.g. Units('mm', "
+                                 f"'deg')), got {units!r}")
     units = units or result.nominal_arm.units
     path = Path(path)
     with atomic_folder(path, foreign=NOT_A_RESULT, own=RESULT_OWN) as tmp:

@@ -85,6 +85,8 @@ def main(argv=None) -> int:
         err = {lab: [] for lab in labels}
         idx = {lab: [] for lab in labels}
         for seed in range(a.seeds):
+            print(f"design_study: K = {K}, seed {seed + 1} of {a.seeds} ...", file=sys.stderr,
+                  flush=True)
             ds = simulate(arm, ["open-loop"], "ideal", seed, poses=K)
             rng = np.random.default_rng(10_000 + seed)
             cand = candidate_configurations(arm, a.candidates, rng)

@@ -95,6 +95,8 @@ def main(argv=None) -> int:
         for r in range(args.repeats):                  # interleaved: load drifts hit both
             for n in args.workers:
                 out = root / f"workers-{n}" / f"run-{r}"
+                print(f"  run {r + 1} of {args.repeats}, {n} worker{'s' * (n != 1)}: "
+                      f"{args.trials} trials ...", file=sys.stderr, flush=True)
                 report = batch_simulate(arm, args.methods, out, seeds=range(args.trials),
                                         simulate_options={"poses": args.poses},
                                         scheduler=clusters[n][0].scheduler_address,

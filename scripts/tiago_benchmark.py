@@ -348,8 +348,13 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.work) if args.work else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
+        print("tiago_benchmark: importing the four sessions ...", file=sys.stderr, flush=True)
         prepare(work, args.position_sigma, args.joint_sigma)
-        runs = [calibrate(work, m) for m in args.models]
+        runs = []
+        for k, m in enumerate(args.models):             # progress on stderr; tables on stdout
+            print(f"tiago_benchmark: calibrating {k + 1} of {len(args.models)}: {m} ...",
+                  file=sys.stderr, flush=True)
+            runs.append(calibrate(work, m))
         print(f"TIAGo held-out benchmark: norm RMSE of point 1 (BL), mm, independent FK of "
               f"the result's arm.yaml + frames.yaml; fitted on training only (markers "
               f"p1..p4, --position-sigma {args.position_sigma}"

@@ -171,7 +171,7 @@ def summarize(df):
 COLORS = {"open-loop": "C0", "cpa": "C1", "jmm": "C2", FUSED: "C3"}
 
 
-def plot(summary, out: Path) -> list[Path]:
+def plot(summary, out: Path, base_poses: int = 250) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -200,7 +200,7 @@ def plot(summary, out: Path) -> list[Path]:
                         ax.plot([lo, hi], [b[f"{q}_rms"].iloc[0]] * 2, "--", color=color,
                                 lw=1, label=f"{ms} (unaffected)")
             if sweep in DEFAULTS or sweep == "poses":
-                ax.axvline(DEFAULTS.get(sweep, 250), color="0.6", lw=0.8)
+                ax.axvline(DEFAULTS.get(sweep, base_poses), color="0.6", lw=0.8)
             ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel(label)
@@ -278,7 +278,7 @@ def main(argv=None) -> int:
     if summary.empty:
         print("trade_study: every calibration failed; see trade_study.csv", file=sys.stderr)
         return 1
-    files = plot(summary, args.out)
+    files = plot(summary, args.out, base_poses)
     print("wrote " + ", ".join(str(f) for f in [args.out / "trade_study.csv",
                                                  args.out / "trade_summary.csv", *files]))
     return 0

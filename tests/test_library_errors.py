@@ -12,8 +12,10 @@ from probcal import selection
 from probcal.arms import builtin_arm
 from probcal.batch import batch_calibrate, batch_simulate
 from probcal.calibration import calibrate
-from probcal.dataset import write
-from probcal.design import write_configurations
+from probcal.analysis import prediction
+from probcal.analysis.comparison import compare_results
+from probcal.dataset import load, write
+from probcal.design import candidate_configurations, write_configurations
 from probcal.errors import ProbcalError
 from probcal.evaluation import evaluate
 from probcal.online import run_online
@@ -74,12 +76,21 @@ def test_paths_and_strings_are_understood(folders):
     (lambda ds, root: calibrate(ds, deflection="j2", gravity=[0, 0, 0]),
      "gravity must be a finite, non-zero 3-vector"),
     (lambda ds, root: write(replace(ds, poses=ds.poses.assign(y=np.inf)), root / "W"),
-     "cannot write: y is not a finite number"),
+     "cannot write: y is not a finite number at row 0"),
     (lambda ds, root: write_configurations(root / "D" / "poses.csv", ds.arm,
                                            ds.poses[ds.arm.joint_names].to_numpy()),
      "would overwrite the poses.csv"),
     (lambda ds, root: selection.predictive_variance_factor(
         simulate("puma560", "open-loop", poses=10), calibrate(ds)), "not the result's arm"),
+    (lambda ds, root: compare_results(root / "R", root / "R", seed=-1), "seed (--seed) must"),
+    (lambda ds, root: prediction.predict_result(root / "R", np.zeros((2, 3))),
+     "readings q must be (N, 5)"),
+    (lambda ds, root: prediction.predict_result(root / "R", np.full((2, 5), np.nan)),
+     "with non-finite values"),
+    (lambda ds, root: candidate_configurations(ds.arm, -5, np.random.default_rng(0)),
+     "count (--candidates) must be"),
+    (lambda ds, root: load(None), "a dataset folder path is needed"),
+    (lambda ds, root: write_result(None, root / "W"), "write_result needs a probcal.solve"),
 ])
 def test_mistakes_are_one_line_errors(folders, call, phrase):
     root, ds = folders

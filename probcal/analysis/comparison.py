@@ -410,6 +410,8 @@ def _postures(a: _Side, b: _Side, postures, samples: int, seed: int) -> tuple[np
         return read_postures(postures, arm, "A's arm")[:2]
     if samples < 1:
         raise ArgumentError(None, f"samples (--samples) must be at least 1, got {samples}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ArgumentError(None, f"seed (--seed) must be an integer >= 0, got {seed!r}")
     lim = arm.limits()
     source = "random in the joint limits"
     # a result fitted at one configuration (JMM: one clamped pose) has ranges of zero

@@ -487,9 +487,15 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
     (largest principal), sigma_calibration (the parameters' part alone), c00..c22 (m^2).
     ``joint_sigma`` is the readings' own noise, so prismatic joints take theirs (m)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
+    n = result.arm.n
+    if q.ndim != 2 or q.shape[1] != n or not np.all(np.isfinite(q)):
+        raise CalibrationError(None, f"readings q must be (N, {n}) finite numbers, one column "
+                                     f"per joint of {result.arm.name}, got shape {q.shape}"
+                                     + ("" if np.all(np.isfinite(q)) else " with non-finite "
+                                        "values"))
     ids = np.arange(len(q)) if ids is None else np.asarray(ids)
     if len(ids) != len(q):
-        raise ValueError(f"{len(ids)} ids for {len(q)} configurations")
+        raise CalibrationError(None, f"{len(ids)} ids for {len(q)} configurations")
     where = getattr(result, "frames_file", None)
     if not result.trackers or not result.markers:
         raise CalibrationError(where, "the result has no tracker or marker frames (it was "
