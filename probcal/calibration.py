@@ -126,8 +126,8 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
     start = (meas, init)
     if meas.deflection is not None:
         meas, init, result = _deflection_at_estimate(meas, init, result, kwargs)
-        phases.update((k, v) for k, v in result.fit["seconds"].items()
-                      if k == "deflection_at_estimate")
+        if "deflection_at_estimate" in result.fit["seconds"]:
+            phases["deflection_at_estimate"] = result.fit["seconds"]["deflection_at_estimate"]
     if reweight and len(meas.methods) > 1:
         result = _reweighted(meas, init, result, hold, kwargs)
     if result is not first:                     # later solves: the first one's time too

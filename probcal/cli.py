@@ -101,7 +101,7 @@ def _run(args) -> int:
     except OSError as e:
         if e.filename:
             what = f"{e.filename}: "
-        elif e.errno in (errno.ENOSPC, errno.EIO, errno.EDQUOT):
+        elif e.errno in (errno.ENOSPC, errno.EIO, getattr(errno, "EDQUOT", errno.ENOSPC)):
             what = "cannot write the standard output: "      # a print on a full disk
             _drop_stdout()
         else:

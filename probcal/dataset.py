@@ -1096,7 +1096,12 @@ def check_tables(ds: Dataset) -> None:
 def numeric_values(table: pd.DataFrame, columns) -> tuple[np.ndarray, tuple | None]:
     """``table[columns]`` as floats (text that is no number becomes NaN), and (row
     position, column) of the first value that is not a finite number, or None."""
-    values = table[list(columns)].apply(pd.to_numeric, errors="coerce").to_numpy(float)
+    sub = table[list(columns)]
+    if all(pd.api.types.is_numeric_dtype(t) and not pd.api.types.is_bool_dtype(t)
+           for t in sub.dtypes):
+        values = sub.to_numpy(float)                  # the usual case: no parsing needed
+    else:
+        values = sub.apply(pd.to_numeric, errors="coerce").to_numpy(float)
     bad = ~np.isfinite(values)
     if not bad.any():
         return values, None

@@ -71,7 +71,7 @@ import numpy as np
 import pandas as pd
 
 from probcal.calibration import calibrate
-from probcal.dataset import Dataset
+from probcal.dataset import Dataset, as_dataset
 from probcal.errors import CalibrationError, ProbcalError
 from probcal.model.arm import joints_differ
 from probcal.solve import Result
@@ -329,7 +329,6 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
     ``flange_start``: a flange fit of this dataset to start the flange rung from (its
     held parameters; else the full fit is made first).
     """
-    from probcal.dataset import as_dataset
     dataset = as_dataset(dataset)
     validation = None if validation is None else as_dataset(validation, "validation")
     file = None if dataset.path is None else str(dataset.path)
@@ -447,7 +446,6 @@ def calibrate_model(dataset: Dataset, model: str = "full", methods=None, *,
     """
     if model not in MODELS:
         raise ProbcalError(None, f"unknown model {model!r} (use {', '.join(MODELS)})")
-    from probcal.dataset import as_dataset
     dataset = as_dataset(dataset)
     validation = None if validation is None else as_dataset(validation, "validation")
     t0 = time.perf_counter()
@@ -514,7 +512,6 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
     (``sqrt(mean d^2 / 3)``), ``mean_mahalanobis2``, ``within_1_2_3_sigma`` (the shares
     of the held-out positions within 1, 2, 3 sigma before the factor) and ``seconds``."""
     from probcal.analysis import prediction
-    from probcal.dataset import as_dataset
     dataset = as_dataset(dataset)
 
     file = None if dataset.path is None else str(Path(dataset.path) / "poses.csv")
@@ -573,7 +570,8 @@ def predictive_line(info: dict) -> str:
     within = " / ".join(f"{100 * v:.0f} %" for v in info["within_1_2_3_sigma"])
     return (f"  predictive variance ({info['folds']}-fold cross-validation, "
             f"{info['positions']} positions): factor {info['factor']:.3g} on the scaled "
-            f"covariance (before it, {within} within 1 / 2 / 3 sigma; a right covariance gives 68 / 95 / 99.7 %)")
+            f"covariance (before it, {within} within 1 / 2 / 3 sigma; a right covariance "
+            f"gives 68 / 95 / 99.7 %)")
 
 
 def model_line(result: Result, units: Units) -> str:
@@ -623,7 +621,6 @@ def select_joint_sigma(dataset: Dataset, methods=None, *, rung: str = "full",
     """The revolute joint-reading sigma (rad) of ``sigmas`` with the smallest error on
     poses not fitted (as :func:`select_model`, one rung); and fit.yaml's
     ``joint_sigma_selection`` mapping (angles in the dataset's units)."""
-    from probcal.dataset import as_dataset
     dataset = as_dataset(dataset)
     validation = None if validation is None else as_dataset(validation, "validation")
     t0 = time.perf_counter()

@@ -58,7 +58,8 @@ def main(argv=None) -> int:
     ap.add_argument("--arm", default="sarcos5")
     ap.add_argument("--methods", default="open-loop")
     ap.add_argument("--poses", type=positive_int, default=100)
-    ap.add_argument("--chunk", type=positive_int, default=None, help="trials per task (default: auto)")
+    ap.add_argument("--chunk", type=positive_int, default=None,
+                    help="trials per task (default: auto)")
     ap.add_argument("--repeats", type=positive_int, default=1,
                     help="runs per worker count, interleaved; the best is reported")
     ap.add_argument("--out", help="keep the batch folders here (default: a temporary folder)")

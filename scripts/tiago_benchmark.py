@@ -324,8 +324,8 @@ def honesty(result: Path, work: Path, plot: Path | None) -> str:
                              f"{100 * m[3]:>5.0f}%{'':<12} "
                              f"{100 * ax['x'][1]:>5.0f}% {100 * ax['y'][1]:>5.0f}% "
                              f"{100 * ax['z'][1]:>5.0f}%")
-    lines.append("  (a right covariance: 68 / 95 / 99.7 %; 'pred. sigma' is sqrt(mean trace C), the "
-                 "predicted RMS error norm)")
+    lines.append("  (a right covariance: 68 / 95 / 99.7 %; 'pred. sigma' is sqrt(mean trace C), "
+                 "the predicted RMS error norm)")
     if plot is not None:
         pr.plot_coverage(tables, plot, title=f"TIAGo p1, {result.name}, covariance "
                                              f"{scalings[-1][0].replace('x ', 'x (') + ')^2'}")

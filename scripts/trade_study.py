@@ -225,7 +225,8 @@ def positive_int(text: str) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml")
-    ap.add_argument("--seeds", type=positive_int, default=8, help="seeds 0..N-1 per point (default 8)")
+    ap.add_argument("--seeds", type=positive_int, default=8,
+                    help="seeds 0..N-1 per point (default 8)")
     ap.add_argument("--poses", type=positive_int, default=250,
                     help="open-loop poses away from the poses sweep (default 250)")
     ap.add_argument("--crb-points", type=positive_int, default=9,

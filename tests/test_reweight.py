@@ -113,4 +113,5 @@ def test_iterations_and_time_count_every_reweighting_round(understated, capsys):
     assert res.fit["iterations"] > plain.fit["iterations"]
     from probcal.summary import summary_text
     text = summary_text(res)
-    assert f"{rounds} reweighting rounds" in text and "the last solve: optimize" in text and "first solve" in text
+    assert f"{rounds} reweighting rounds" in text and "the last solve: optimize" in text
+    assert "first solve" in text
