@@ -118,7 +118,8 @@ def summary_text(result: Result, units: Units | None = None) -> str:
     secs = fit["seconds"]
     phases = f"optimize {secs['optimize']:.2f} s, covariance {secs['covariance']:.2f} s"
     later = [f"{label} {secs[key]:.2f} s" for key, label in (
-        ("first_solve", "first solve"), ("deflection_at_estimate", "again at the estimate"),
+        ("first_solve", "first solve"), ("reidentify", "re-identified solve"),
+        ("deflection_at_estimate", "again at the estimate"),
         ("reweighting", f"{fit.get('reweight_rounds')} reweighting rounds")) if key in secs]
     if later:
         phases = "; ".join(later) + "; the last solve: " + phases

@@ -18,6 +18,7 @@ from probcal.dataset import write
 from probcal.model.arm import Arm, Joint
 from probcal.model.kinematics import forward, point_jacobian
 from probcal.simulate import simulate
+from probcal.summary import summary_text
 
 DEG = np.pi / 180
 
@@ -155,6 +156,7 @@ def test_reidentify_frees_the_tilt_direction_of_a_parallel_pair():
     assert "j1.theta_offset" in once.fit["held"]
     assert twice.fit["reidentified"] == ["j1.theta_offset"]
     assert "j1.theta_offset" not in twice.fit["held"]
+    assert "re-identified solve" in summary_text(twice)      # its time is accounted for
     noise = np.sqrt(3) * 1e-4                               # RMS norm of the noise
     assert twice.fit["position_rms_after"]["open-loop"] < 1.05 * noise
     assert once.fit["position_rms_after"]["open-loop"] > 3 * noise
