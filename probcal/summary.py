@@ -31,6 +31,9 @@ def iteration_caveat(fit: dict) -> str | None:
 
 
 def _fmt_len(v_m: float, units: Units) -> str:
+    """A length in the arm's unit; one under 0.1 m of an arm in metres in mm, as it is read."""
+    if units.length == "m" and abs(v_m) < 0.1:
+        return f"{v_m * 1e3:.4g} mm"
     return f"{v_m / units.length_scale:.4g} {units.length}"
 
 

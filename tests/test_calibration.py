@@ -298,3 +298,17 @@ def test_estimated_angles_are_written_within_half_a_turn_of_nominal():
     np.testing.assert_array_equal(near.params[kinds == "length"], p[kinds == "length"])
     q = np.random.default_rng(0).uniform(-2, 2, (10, arm.n))
     np.testing.assert_allclose(kin.forward(near, q), kin.forward(turned, q), atol=1e-12)
+
+
+def test_the_summary_gives_small_lengths_of_a_metre_arm_in_mm():
+    """An arm in metres: the marker position RMS (sub-millimetre after a fit) reads in mm,
+    the value itself unchanged (fit.yaml keeps SI)."""
+    from probcal.summary import summary_text
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 2, poses=30)
+    assert ds.arm.units.length == "m"
+    res = calibrate(ds)
+    line = next(x for x in summary_text(res).splitlines() if "marker position RMS" in x)
+    after = res.fit["position_rms_after"]["open-loop"]
+    assert line.endswith(f"-> {after * 1e3:.4g} mm"), line
+    mm = summary_text(res, Units("mm", "deg"))
+    assert f"-> {after * 1e3:.4g} mm" in mm
