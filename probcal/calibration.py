@@ -27,7 +27,8 @@ from probcal.classic.jmm import wrench_directions
 from probcal.dataset import Dataset, as_dataset
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues
-from probcal.model.deflection import DOWN, Deflection, deflection_joints, with_determined_terms
+from probcal.model.deflection import (DOWN, Deflection, deflection_joints, unit_direction,
+                                      with_determined_terms)
 from probcal.problem import initial_values, measurements
 from probcal.reweight import scale_noise, scales_settled, updated_scales
 from probcal.solve import Result, identify, solve
@@ -161,12 +162,9 @@ def _check_arguments(dataset, max_iterations, hold, start, gravity) -> None:
                                      f"arm), got {type(start).__name__}")
     if gravity is not None:
         try:
-            g = np.asarray(gravity, dtype=float)
-        except (TypeError, ValueError):
-            g = np.zeros(0)
-        if g.shape != (3,) or not np.all(np.isfinite(g)) or not np.any(g):
-            raise CalibrationError(None, f"gravity must be a finite, non-zero 3-vector in frame "
-                                         f"0, got {gravity!r}")
+            unit_direction(gravity)
+        except ValueError as e:
+            raise CalibrationError(None, f"{e} (a direction in frame 0)") from None
 
 
 def _pinned_offsets(arm, hold, prior) -> set:

@@ -355,17 +355,27 @@ def owning_folder(path: str | Path, *, arm_yaml_counts: bool = True
     holding a measurement file or parameters.csv (or, with ``arm_yaml_counts``, an
     arm.yaml); else None."""
     path = Path(path).absolute()
-    marks = ["parameters.csv", *(f"{k}.csv" for k in MEASUREMENT_FILES)] + \
-        (["arm.yaml"] if arm_yaml_counts else [])
     # truth/arm.yaml before arm.yaml: the outermost folder is named
     for rel in sorted(set(DATASET_OWN[0] + RESULT_OWN[0]), key=lambda r: -len(Path(r).parts)):
         parts = Path(rel).parts
         if len(path.parts) <= len(parts) or path.parts[-len(parts):] != parts:
             continue
         folder = path.parents[len(parts) - 1]
-        if any((folder / m).is_file() for m in marks):
-            return folder, ("result" if (folder / "parameters.csv").is_file()
-                            else "dataset"), rel
+        kind = folder_kind(folder) or (
+            "dataset" if arm_yaml_counts and (folder / "arm.yaml").is_file() else None)
+        if kind:
+            return folder, kind, rel
+    return None
+
+
+def folder_kind(folder: str | Path) -> str | None:
+    """'result' for a folder holding parameters.csv, 'dataset' for one holding a
+    measurement file, else None."""
+    folder = Path(folder)
+    if (folder / "parameters.csv").is_file():
+        return "result"
+    if any((folder / f"{k}.csv").is_file() for k in MEASUREMENT_FILES):
+        return "dataset"
     return None
 
 

@@ -122,14 +122,13 @@ def marginal_covariance(problem: Problem, values, keys: list, file=None) -> np.n
 def _column_names(problem: Problem, keys) -> list[str]:
     """A name per tangent column of ``keys`` (in order): DH parameters by name, a pose's
     six components as rot x..z, trans x..z (GTSAM's Pose3 tangent), others by index."""
-    arm, free = problem.layout.arm, problem.layout.free
+    arm = problem.layout.arm
     labels = {k: (label, kind) for k, label, kind in problem.nuisance_keys}
     out = []
     for k in keys:
         if k in problem.dh_keys:
-            j = problem.dh_keys.index(k)
-            out += [n for n, f in zip(arm.param_names[4 * j:4 * j + 4], free[4 * j:4 * j + 4])
-                    if f]
+            out += [arm.param_names[c]
+                    for c in problem.layout.free_columns(problem.dh_keys.index(k))]
             continue
         label, kind = labels.get(k, (str(k), "vector"))
         parts = {"pose3": ("rx", "ry", "rz", "tx", "ty", "tz"), "point3": ("x", "y", "z")}

@@ -83,18 +83,17 @@ def check_outputs(out, plot, inputs=()) -> None:
 def note_inside_folders(*paths) -> None:
     """On stderr, for each written path inside a probcal result or dataset folder: a
     later 'calibrate --out' or 'simulate --out' there refuses to replace the folder."""
-    from probcal.dataset import MEASUREMENT_FILES
+    from probcal.dataset import folder_kind
 
     for path in paths:
         if not path:
             continue
         folder = Path(path).absolute().parent
-        if (folder / "parameters.csv").is_file():
-            again = f"'probcal calibrate --out {folder}'"
-        elif any((folder / f"{k}.csv").is_file() for k in MEASUREMENT_FILES):
-            again = f"a new dataset written to {folder}"
-        else:
+        kind = folder_kind(folder)
+        if kind is None:
             continue
+        again = (f"'probcal calibrate --out {folder}'" if kind == "result" else
+                 f"a new dataset written to {folder}")
         print(f"note: {path} is inside the probcal folder {folder}: {again} then refuses "
               f"to replace the folder (keep outputs beside it)", file=sys.stderr)
 

@@ -70,12 +70,7 @@ class Deflection:
     reference: np.ndarray | None = None
 
     def __post_init__(self):
-        g = np.asarray(self.gravity, dtype=float)
-        big = np.max(np.abs(g)) if g.shape == (3,) else 0.0
-        if not (np.isfinite(big) and big > 0):
-            raise ValueError(f"gravity must be a finite, non-zero 3-vector, got {g!r}")
-        g = g / big                                    # tiny or huge vectors: no underflow
-        object.__setattr__(self, "gravity", g / np.linalg.norm(g))
+        object.__setattr__(self, "gravity", unit_direction(self.gravity))
         object.__setattr__(self, "load_point", np.asarray(self.load_point, dtype=float))
         object.__setattr__(self, "joints", tuple(int(j) for j in self.joints))
         v = np.zeros(self.size) if self.values is None else np.asarray(self.values, float)
@@ -164,6 +159,20 @@ class Deflection:
         q = np.atleast_2d(np.asarray(q, dtype=float))
         D = self.regressor(arm, q) if D is None else D
         return q + D @ self.values
+
+
+def unit_direction(v, what: str = "gravity") -> np.ndarray:
+    """``v`` (3,) scaled to unit length, or a ValueError unless it is a finite, non-zero
+    3-vector (scaled by its largest entry first: tiny or huge vectors do not underflow)."""
+    try:
+        g = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        g = np.zeros(0)
+    big = np.max(np.abs(g)) if g.shape == (3,) else 0.0
+    if not (np.isfinite(big) and big > 0):
+        raise ValueError(f"{what} must be a finite, non-zero 3-vector, got {v!r}")
+    g = g / big
+    return g / np.linalg.norm(g)
 
 
 def arm_in_reference(arm: Arm, model: Deflection, other: Deflection) -> Arm:
