@@ -129,8 +129,7 @@ def rounds_text(rounds: list, units: Units, criterion: str | None = None) -> str
     for k, r in enumerate(rounds, start=1):
         mark = "  <- chosen" if r["chosen"] else ""
         lines.append(f"  {k:>5}  {r['joint_sigma']:>10.4g} {units.angle:<3}  "
-                     f"{r['model']:<{w}} {_length(r['score_rmse'], units.length, 8)} "
-                     f"{units.length:<2}  "
+                     f"{r['model']:<{w}} {_length(r['score_rmse'], units.length, 8)}  "
                      f"{', '.join(r['deflection']) or 'none'}{mark}")
     return "\n".join(lines)
 

@@ -65,11 +65,12 @@ class Evaluation:
         return out
 
     def text(self, units: Units) -> str:
-        lu, au = units.length, units.angle
+        """The summary as aligned lines (lengths in ``units.shown``: mm for an arm in m)."""
+        lu, au, L = units.shown.length, units.angle, units.shown.length_scale
         lines = [f"evaluation of {self.result} on {self.dataset}: {len(self.errors)} rows"]
 
         def length(v):                            # value and unit, right-aligned together
-            return f"{f'{v / units.length_scale:.4g} {lu}':>12}"
+            return f"{f'{v / L:.4g} {lu}':>12}"
 
         head = f"  {'marker':<16} {'n':>5} {'RMSE':>12} {'max':>12} {'mean':>12}"
         lines.append(head + (f" {'orient. RMSE':>13}" if any(
@@ -155,7 +156,8 @@ class Evaluation:
             for label in ("inside", "outside"):
                 g = r[label]
                 row = (f"  {label:<8} {g['n_position']:>5} positions, RMSE "
-                       f"{g['position_rmse'] / units.length_scale:.4g} {units.length}")
+                       f"{g['position_rmse'] / units.shown.length_scale:.4g} "
+                       f"{units.shown.length}")
                 if "within" in g:
                     row += ", within 1 / 2 / 3 sigma " + " / ".join(
                         f"{100 * g['within'][k]:.0f} %" for k in (1, 2, 3))

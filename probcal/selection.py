@@ -75,7 +75,7 @@ from probcal.dataset import Dataset, as_dataset
 from probcal.errors import CalibrationError, ProbcalError
 from probcal.model.arm import joints_differ
 from probcal.solve import Result
-from probcal.units import ANGLE_TO_SI, Units
+from probcal.units import ANGLE_TO_SI, Units, shown_length
 
 RUNGS = ("frames", "offsets", "flange", "full", "prior")
 MODELS = ("auto",) + RUNGS
@@ -301,15 +301,16 @@ class Selection:
                 lines.append(f"  {r['model']:<{width}}  not fitted: {why[str(r['model'])]}")
                 continue
             lines.append(f"  {r['model']:<{width}}  {int(r['dh_estimated']):>7}  "
-                         f"{_length(r['train_rmse'] / L, units.length, 7)} {units.length:<2}  "
-                         f"{_length(r['score_rmse'] / L, units.length, 8)} {units.length:<2}{mark}")
+                         f"{_length(r['train_rmse'] / L, units.length, 7)}  "
+                         f"{_length(r['score_rmse'] / L, units.length, 8)}{mark}")
         return "\n".join(lines)
 
 
 def _length(v, unit: str, width: int) -> str:
-    """A table cell: a length in ``unit`` to the micrometre (3 decimals in mm, 6 in m)."""
-    v = float("nan") if v is None else float(v)
-    return f"{v:>{width}.{3 if unit == 'mm' else 6}f}"
+    """A table cell: a length given in ``unit``, printed in mm to the micrometre with its
+    unit (:func:`probcal.units.shown_length`)."""
+    v, name = shown_length(float("nan") if v is None else float(v), unit)
+    return f"{v:>{width}.3f} {name:<2}"
 
 
 def _num(v) -> float | None:
@@ -664,8 +665,8 @@ def joint_sigma_text(info: dict) -> str:
         mark = "  <- chosen" if r["chosen"] else ""
         mrad = f"{r['joint_sigma'] * to_mrad:.3g} mrad"
         lines.append(f"  {r['joint_sigma']:>10.4g} {info['angle_unit']:<3} {mrad:>11}  "
-                     f"{_length(r['score_rmse'], info['length_unit'], 7)} "
-                     f"{info['length_unit']}{tag}{mark}")
+                     f"{_length(r['score_rmse'], info['length_unit'], 7)}"
+                     f"{tag}{mark}")
     return "\n".join(lines)
 
 
@@ -771,7 +772,7 @@ def deflection_text(info: dict) -> str:
     for r in info["steps"]:
         mark = "  <- added" if r["added"] and r["joints"] else ""
         label = ", ".join(r["joints"]) or "none"
-        lines.append(f"  {label:<{width}}  {_length(r['score_rmse'], info['length_unit'], 7)} "
-                     f"{info['length_unit']}{mark}")
+        lines.append(f"  {label:<{width}}  {_length(r['score_rmse'], info['length_unit'], 7)}"
+                     f"{mark}")
     lines.append(f"  chosen: {', '.join(info['chosen']) or 'no deflection'}")
     return "\n".join(lines)

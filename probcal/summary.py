@@ -31,10 +31,8 @@ def iteration_caveat(fit: dict) -> str | None:
 
 
 def _fmt_len(v_m: float, units: Units) -> str:
-    """A length in the arm's unit; one under 0.1 m of an arm in metres in mm, as it is read."""
-    if units.length == "m" and abs(v_m) < 0.1:
-        return f"{v_m * 1e3:.4g} mm"
-    return f"{v_m / units.length_scale:.4g} {units.length}"
+    """A length (m) as the terminal shows it (:attr:`Units.shown`: mm for an arm in m)."""
+    return f"{v_m / units.shown.length_scale:.4g} {units.shown.length}"
 
 
 def summary_text(result: Result, units: Units | None = None) -> str:

@@ -52,6 +52,13 @@ class Units:
         return {"length": self.length, "angle": self.angle,
                 "compliance": f"{self.angle}/{self.length}", "none": ""}[kind]
 
+    @property
+    def shown(self) -> "Units":
+        """The units a terminal table prints lengths in: mm for an arm in metres (its
+        calibration errors are fractions of a millimetre, and engineers read mm), the arm's
+        own otherwise; angles unchanged. Files always keep the arm's units."""
+        return Units("mm", self.angle) if self.length == "m" else self
+
     def to_dict(self) -> dict:
         return {"length": self.length, "angle": self.angle}
 
@@ -65,3 +72,9 @@ class Units:
 
 
 SI = Units("m", "rad")
+
+
+def shown_length(value: float, unit: str) -> tuple[float, str]:
+    """A length in the file unit ``unit`` as a terminal table prints it (:attr:`Units.shown`):
+    the value and its unit name."""
+    return (value * 1e3, "mm") if unit == "m" else (value, unit)

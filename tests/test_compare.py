@@ -228,6 +228,10 @@ def test_cli_prints_writes_the_table_and_refuses_bad_input(results, tmp_path, ca
     text = capsys.readouterr().out
     assert "the two differ by more than their uncertainty" in text and "j3.a" in text
     assert "over 50 postures" in text and "held in both" in text
+    # an arm in m prints its lengths in mm (the shift, 3 mm); the CSV keeps m (below)
+    row = next(line.split() for line in text.splitlines() if line.startswith("  j3.a "))
+    assert row[2] == row[4] == row[6] == row[8] == "mm"
+    assert float(row[5]) == pytest.approx(SHIFT * 1e3, abs=0.1)
     df = pd.read_csv(out)
     assert {"name", "unit", "a", "a_std", "b", "b_std", "difference", "difference_std", "z",
             "status"} <= set(df.columns)

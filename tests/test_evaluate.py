@@ -57,6 +57,10 @@ def test_cli_prints_and_writes_errors_in_dataset_units(folders, capsys, tmp_path
     assert {"pose", "tracker", "marker", "ex", "ey", "ez", "position_error", "sigma",
             "mahalanobis2"} <= set(df.columns)
     ev = evaluate(result, load(test))
+    # sarcos5 is in m: the terminal gives its RMSE in mm, the CSV in m
+    row = next(line.split() for line in text.splitlines() if line.startswith("  all "))
+    assert row[3] == "mm" and float(row[2]) == pytest.approx(
+        ev.summary["all"]["position_rmse"] * 1e3, rel=1e-3)
     scale = load(test).arm.units.length_scale
     np.testing.assert_allclose(df["position_error"] * scale, ev.errors["position_error"],
                                rtol=1e-9)

@@ -46,7 +46,7 @@ from probcal.analysis.consistency import wrap_angle
 from probcal.errors import ArgumentError, CalibrationError, DatasetError
 from probcal.model import kinematics as kin
 from probcal.model.arm import Arm, joints_differ
-from probcal.units import Units
+from probcal.units import Units, shown_length
 
 UNCERTAINTY = ("scaled", "stated")
 DEFAULT_SAMPLES = 1000
@@ -228,8 +228,12 @@ class Comparison:
                  f"{self._uncertainty_label()}"]
         tab = self.table_in_units()
 
-        def num(v, unit, digits=4):
-            return "" if not np.isfinite(v) else f"{v:.{digits}g} {unit}"
+        def num(v, unit, digits=4):            # lengths of an arm in m shown in mm
+            if not np.isfinite(v):
+                return ""
+            if unit == u.length:
+                v, unit = shown_length(v, unit)
+            return f"{v:.{digits}g} {unit}"
 
         head = ("parameter", "A", "B", "B - A", "std", "z")
         cells = [(r["name"], num(r["a"], r["unit"], 7), num(r["b"], r["unit"], 7),
@@ -255,7 +259,7 @@ class Comparison:
             lines.append("no parameter is estimated by both: no test")
         if pos:
             def length(v):
-                return f"{v / u.length_scale:.4g} {u.length}"
+                return f"{v / u.shown.length_scale:.4g} {u.shown.length}"
 
             def angle(v):
                 return f"{v / u.angle_scale:.4g} {u.angle}"
@@ -642,9 +646,10 @@ class Pairs:
             pair = f"{label[r['a']]}-{label[r['b']]}"
             z = f"{r['largest']} ({r['largest_z']:+.2f})" if isinstance(r["largest"], str) \
                 else ""
-            rms = (f"{r['position_rms'] / u.length_scale:.4g} {u.length}" if r["aligned"]
-                   else "n/a")
-            exp = (f"{r['expected_position_rms'] / u.length_scale:.4g} {u.length}"
+            shown = u.shown
+            rms = (f"{r['position_rms'] / shown.length_scale:.4g} {shown.length}"
+                   if r["aligned"] else "n/a")
+            exp = (f"{r['expected_position_rms'] / shown.length_scale:.4g} {shown.length}"
                    if r["aligned"] else "")
             p = f"{r['p_value']:.3g}" if r["dof"] else ""
             chi2 = f"{r['chi2']:.4g}" if r["dof"] else "no test"

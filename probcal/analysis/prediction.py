@@ -440,7 +440,7 @@ class Forecast:
                       f"calibrated at)"}[self.uncertainty]
 
     def text(self, units=None) -> str:
-        units = units or self.arm.units
+        units = (units or self.arm.units).shown         # an arm in m: sigmas in mm
         lu, s = units.length, units.length_scale
         label = self._label()
         t = self.table

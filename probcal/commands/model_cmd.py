@@ -266,16 +266,16 @@ def run_to_urdf(args) -> int:
     differs = _check_converted_from(parameters, arm, chain, result)
     make_parent(out)
     cal = write_calibrated_urdf(urdf, chain, arm, out)
-    L, A = units.length_scale, units.angle_scale
+    L, A, lu = units.shown.length_scale, units.angle_scale, units.shown.length   # mm for m
     print(f"wrote {out}: {len(cal.origins)} joint origins of {base} -> {args.tip} calibrated")
     print(f"  {'joint':<20} {'moved':>10} {'turned':>10}")
     for j in chain.moving_joints:
         d = invert_transform(j.origin) @ cal.origins[j.name]
-        print(f"  {j.name:<20} {np.linalg.norm(d[:3, 3]) / L:>7.4g} {units.length:<2} "
+        print(f"  {j.name:<20} {np.linalg.norm(d[:3, 3]) / L:>7.4g} {lu:<2} "
               f"{np.linalg.norm(so3_log(d[:3, :3])) / A:>7.4g} {units.angle}")
     gauge = cal.base2dh @ invert_transform(chain.base2dh)
     print(f"the chain's mounting on {base} (a tracker cannot see it; chosen nearest the "
-          f"nominal): moved {np.linalg.norm(gauge[:3, 3]) / L:.4g} {units.length}, turned "
+          f"nominal): moved {np.linalg.norm(gauge[:3, 3]) / L:.4g} {lu}, turned "
           f"{np.linalg.norm(so3_log(gauge[:3, :3])) / A:.4g} {units.angle}")
     if np.linalg.norm(so3_log(gauge[:3, :3])) > np.radians(5):
         first = next((j.name for j in chain.moving_joints if j.type != "prismatic"), None)
@@ -285,7 +285,7 @@ def run_to_urdf(args) -> int:
               f"it (docs/real-robot.md)")
     tip_move = invert_transform(chain.tip2last) @ cal.tip2last     # the tip link on frame n
     print(f"the {args.tip} link on the last DH frame: moved "
-          f"{np.linalg.norm(tip_move[:3, 3]) / L:.4g} {units.length}, turned "
+          f"{np.linalg.norm(tip_move[:3, 3]) / L:.4g} {lu}, turned "
           f"{np.linalg.norm(so3_log(tip_move[:3, :3])) / A:.4g} {units.angle} (a tool or "
           f"marker defined in the {args.tip} link moves with it)")
     base_in_dh = invert_transform(cal.base2dh)
