@@ -206,7 +206,7 @@ def parse_args(argv):
     ap.add_argument("--naive-max", type=int, default=2000,
                     help="skip the naive one-factor-per-pose GTSAM above this many poses "
                          "(default 2000)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     ap.add_argument("--joint-sigma", type=float, default=0.0,
                     help="joint-reading noise, deg (default 0: then all three solve exactly "
                          "the same least squares; probcal and the naive graph propagate it, "

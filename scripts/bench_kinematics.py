@@ -5,8 +5,9 @@
    DH) against a per-pose Python loop calling the same functions one pose at a time
    (what a naive implementation does); prints both times and their ratio.
 2. Scaling: time and peak memory (tracemalloc) of the batched call for several N, with
-   time/N and memory/N; the verdict is 'linear' when the largest per-pose value is
-   within 2x of the smallest.
+   time/N and memory/N; the verdict is the growth exponent of time and of memory
+   (``benchtools.growth_text``: linear up to N^1.15, over all sizes and over the last
+   step), and the exit status is 1 when either is not linear.
 
 Times are the best of ``--repeats`` runs of ``time.perf_counter``.
 
@@ -22,7 +23,7 @@ import numpy as np
 
 from probcal.model.arm import Arm, Joint
 from probcal.model.kinematics import forward, point_jacobian
-from benchtools import peak_memory
+from benchtools import growth_text, peak_memory, run_script
 
 DEFAULT_SIZES = (1000, 2000, 5000, 10000, 20000)
 MARKER = np.array([0.05, -0.02, 0.10])   # a point fixed in the last link frame (m)
@@ -71,19 +72,15 @@ def best_time(fn, repeats: int) -> float:
     return best
 
 
-def verdict(values) -> tuple[str, float]:
-    ratio = max(values) / min(values)
-    return ("linear" if ratio <= 2.0 else "NOT linear"), ratio
-
-
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--poses", type=int, default=10000,
                     help="poses for the batched vs per-pose comparison (default 10000)")
     ap.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)),
-                    help="comma-separated batch sizes for the scaling test")
+                    help="comma-separated increasing batch sizes for the scaling test "
+                         f"(default {','.join(map(str, DEFAULT_SIZES))})")
     ap.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="random poses' seed (default 0)")
     args = ap.parse_args(argv)
     try:
         args.sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
@@ -91,6 +88,8 @@ def parse_args(argv):
         ap.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
     if args.poses < 1 or args.repeats < 1 or not args.sizes or min(args.sizes) < 1:
         ap.error("--poses, --repeats and every size must be positive")
+    if any(b <= a for a, b in zip(args.sizes, args.sizes[1:])):
+        ap.error(f"--sizes must increase, got {','.join(map(str, args.sizes))}")
     return args
 
 
@@ -115,20 +114,20 @@ def main(argv=None) -> int:
 
     print("\nscaling of the batched call")
     print(f"{'N':>8} {'time [s]':>10} {'time/N [us]':>12} {'peak [MiB]':>11} {'peak/N [B]':>11}")
-    t_per, m_per = [], []
+    times, peaks = [], []
     for n in args.sizes:
         qn = random_poses(arm, n, rng)
         t = best_time(lambda: batched(arm, qn), args.repeats)
         m = peak_memory(lambda: batched(arm, qn))
-        t_per.append(t / n)
-        m_per.append(m / n)
-        print(f"{n:>8} {t:>10.4f} {1e6 * t / n:>12.2f} {m / 2**20:>11.2f} {m / n:>11.0f}")
-    tv, tr = verdict(t_per)
-    mv, mr = verdict(m_per)
-    print(f"time/N:   {tv} (max/min = {tr:.2f})")
-    print(f"memory/N: {mv} (max/min = {mr:.2f})")
-    return 0
+        times.append(t)
+        peaks.append(m)
+        print(f"{n:>8} {t:>10.4f} {1e6 * t / n:>12.2f} {m / 2**20:>11.2f} {m / n:>11.0f}",
+              flush=True)
+    (t_text, t_ok), (m_text, m_ok) = (growth_text(args.sizes, v) for v in (times, peaks))
+    print(f"time:   {t_text}")
+    print(f"memory: {m_text}")
+    return 0 if t_ok and m_ok else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -52,10 +52,12 @@ def ends(times: list[float]) -> tuple[float, float]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--arm", default="sarcos5")
-    ap.add_argument("--poses", type=positive_int, default=3000)
-    ap.add_argument("--chunk", type=positive_int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml (default sarcos5)")
+    ap.add_argument("--poses", type=positive_int, default=3000,
+                    help="open-loop poses streamed (default 3000)")
+    ap.add_argument("--chunk", type=positive_int, default=10,
+                    help="poses per update (default 10)")
+    ap.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     args = ap.parse_args(argv)
     if args.poses < 10 * args.chunk:
         ap.error("--poses must be at least 10 chunks")

@@ -114,13 +114,13 @@ def _int_list(text: str) -> list[int]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", default=",".join(CASES),
-                    help=f"comma-separated subset of {', '.join(CASES)}")
+                    help=f"comma-separated subset of {', '.join(CASES)} (default all)")
     ap.add_argument("--scales", type=_int_list, default=[1, 2, 4, 8],
                     help="size multipliers (default 1,2,4,8)")
     ap.add_argument("--repeats", type=int, default=3,
                     help="timings per size, the fastest kept (default 3: a loaded machine's "
                          "noise otherwise reads as growth)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
     args = ap.parse_args(argv)
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = [c for c in cases if c not in CASES]

@@ -248,11 +248,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=parse_seed_arg, default=list(range(100)),
                     help="N (seeds 0..N-1), A:B or a,b,c (default 100)")
-    ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml")
+    ap.add_argument("--arm", default="sarcos5",
+                    help="built-in arm or an arm.yaml (default sarcos5)")
     ap.add_argument("--methods", default="open-loop,cpa,jmm",
-                    help="comma-separated; each alone, and all fused when more than one")
-    ap.add_argument("--poses", type=positive_int, default=250, help="open-loop poses per seed")
-    ap.add_argument("--out", type=Path, default=Path("out/consistency"))
+                    help="comma-separated; each alone, and all fused when more than one "
+                         "(default open-loop,cpa,jmm)")
+    ap.add_argument("--poses", type=positive_int, default=250, help="open-loop poses per seed (default 250)")
+    ap.add_argument("--out", type=Path, default=Path("out/consistency"),
+                    help="batch folders and the summary (default out/consistency)")
     ap.add_argument("--workers", type=int, default=None,
                     help="Dask worker processes (default: one per CPU; 0: this process)")
     args = ap.parse_args(argv)

@@ -89,9 +89,10 @@ def positive_int(text: str) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=positive_int, default=40)
-    ap.add_argument("--poses", type=positive_int, default=60)
-    ap.add_argument("--sigma-um", type=float, default=50.0, help="tracker noise (um)")
+    ap.add_argument("--seeds", type=positive_int, default=40, help="seeds 0..N-1 (default 40)")
+    ap.add_argument("--poses", type=positive_int, default=60,
+                    help="open-loop poses per seed, at least 10 (default 60)")
+    ap.add_argument("--sigma-um", type=float, default=50.0, help="tracker noise, um (default 50)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.poses < 10 or not args.sigma_um > 0:
         ap.error("--seeds >= 1, --poses >= 10 and --sigma-um > 0")

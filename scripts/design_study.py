@@ -47,12 +47,14 @@ def heldout_rmse(ds, q, held, rng) -> float:
 
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--arm", default="sarcos5")
-    p.add_argument("--poses", default="15,30", help="comma-separated K values")
-    p.add_argument("--seeds", type=positive_int, default=6)
-    p.add_argument("--candidates", type=positive_int, default=1000)
-    p.add_argument("--random-sets", type=positive_int, default=3)
-    p.add_argument("--repeats", type=positive_int, default=2, help="noise draws per designed set")
+    p.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml (default sarcos5)")
+    p.add_argument("--poses", default="15,30", help="comma-separated numbers of poses K (default 15,30)")
+    p.add_argument("--seeds", type=positive_int, default=6, help="seeds 0..N-1 (default 6)")
+    p.add_argument("--candidates", type=positive_int, default=1000,
+                   help="random candidate configurations per seed (default 1000)")
+    p.add_argument("--random-sets", type=positive_int, default=3,
+                   help="random pose sets per seed, the baseline (default 3)")
+    p.add_argument("--repeats", type=positive_int, default=2, help="noise draws per designed set (default 2)")
     p.add_argument("--selections", default=DEFAULT_SELECTIONS,
                    help="comma-separated INDEX:METHOD (default: %(default)s)")
     a = p.parse_args(argv)

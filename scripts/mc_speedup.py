@@ -53,15 +53,18 @@ def positive_int(text: str) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=positive_int, default=1000)
-    ap.add_argument("--workers", type=_counts, default=[1, 2], help="e.g. 1,2")
-    ap.add_argument("--arm", default="sarcos5")
-    ap.add_argument("--methods", default="open-loop")
-    ap.add_argument("--poses", type=positive_int, default=100)
+    ap.add_argument("--trials", type=positive_int, default=1000,
+                    help="Monte Carlo trials (default 1000)")
+    ap.add_argument("--workers", type=_counts, default=[1, 2], help="worker counts to compare, e.g. 1,2 (default 1,2)")
+    ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml (default sarcos5)")
+    ap.add_argument("--methods", default="open-loop", help="comma-separated (default open-loop)")
+    ap.add_argument("--poses", type=positive_int, default=100,
+                    help="open-loop poses per trial (default 100)")
     ap.add_argument("--chunk", type=positive_int, default=None,
                     help="trials per task (default: auto)")
     ap.add_argument("--repeats", type=positive_int, default=1,
-                    help="runs per worker count, interleaved; the best is reported")
+                    help="runs per worker count, interleaved; the best is reported "
+                         "(default 1)")
     ap.add_argument("--out", help="keep the batch folders here (default: a temporary folder)")
     args = ap.parse_args(argv)
     if args.trials < 1 or args.repeats < 1:

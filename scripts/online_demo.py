@@ -68,14 +68,18 @@ def changed_stream(arm, a):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--arm", default="sarcos5")
-    p.add_argument("--poses", type=positive_int, default=300)
-    p.add_argument("--chunk", type=positive_int, default=10)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--change-joint", default="j3")
-    p.add_argument("--change-deg", type=float, default=0.5)
-    p.add_argument("--change-at", type=int, default=150)
-    p.add_argument("--out", default="online.png")
+    p.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml (default sarcos5)")
+    p.add_argument("--poses", type=positive_int, default=300,
+                   help="open-loop poses streamed (default 300)")
+    p.add_argument("--chunk", type=positive_int, default=10, help="poses per update (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+    p.add_argument("--change-joint", default="j3",
+                   help="joint whose offset moves in the second stream (default j3)")
+    p.add_argument("--change-deg", type=float, default=0.5,
+                   help="how far it moves, deg (default 0.5)")
+    p.add_argument("--change-at", type=int, default=150,
+                   help="the pose at which it moves (default 150)")
+    p.add_argument("--out", default="online.png", help="the figure (default online.png)")
     a = p.parse_args(argv)
     arm = resolve_arm(a.arm)
 

@@ -638,7 +638,9 @@ def parse_args(argv):
                         "literal (sarcos1993-literal, 2 %% of the joint range)")
     p.add_argument("--compare", action=argparse.BooleanOptionalAction, default=True,
                    help="also print Table 5 with the other RVDT reading (default on)")
-    p.add_argument("--budget", choices=("both", "alone", "marginal", "none"), default="both")
+    p.add_argument("--budget", choices=("both", "alone", "marginal", "none"), default="both",
+                   help="error budget: each source alone, its marginal share, both "
+                        "(default) or none")
     p.add_argument("--budget-seeds", type=positive_int, default=5,
                    help="seeds of the error budget, the first of --seeds (default 5)")
     p.add_argument("--sources", type=_sources, default=list(SOURCES), metavar="LIST",
@@ -659,7 +661,7 @@ def parse_args(argv):
                         "(default), or the random part only (the profile's own sensors.yaml)")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="also write a figure of Table 5 (per seed and mean, both measures)")
-    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes")
+    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--strict", action="store_true", help="exit 1 if a must-show check fails")
     return p.parse_args(argv)
 

@@ -336,7 +336,9 @@ def honesty(result: Path, work: Path, plot: Path | None) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", help="work folder (default: a temporary one)")
-    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
+    ap.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS,
+                    metavar="MODEL", help=f"results to fit and score, of {', '.join(MODELS)} "
+                                          f"(default all)")
     ap.add_argument("--position-sigma", default="0.2mm",
                     help="import --position-sigma (default 0.2mm: the Qualisys noise)")
     ap.add_argument("--joint-sigma", help="import --joint-sigma (default: the documented "

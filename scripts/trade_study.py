@@ -222,16 +222,24 @@ def positive_int(text: str) -> int:
     return check(text)
 
 
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer of at least 0."""
+    from probcal.commands.args import nonnegative_int as check
+    return check(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--arm", default="sarcos5", help="built-in arm or an arm.yaml")
+    ap.add_argument("--arm", default="sarcos5",
+                    help="built-in arm or an arm.yaml (default sarcos5)")
     ap.add_argument("--seeds", type=positive_int, default=8,
                     help="seeds 0..N-1 per point (default 8)")
     ap.add_argument("--poses", type=positive_int, default=250,
                     help="open-loop poses away from the poses sweep (default 250)")
-    ap.add_argument("--crb-points", type=positive_int, default=9,
-                    help="points of the finer Cramer-Rao grid per sweep (0: none)")
-    ap.add_argument("--out", type=Path, default=Path("out/trade_study"))
+    ap.add_argument("--crb-points", type=nonnegative_int, default=9,
+                    help="points of the finer Cramer-Rao grid per sweep (default 9; 0: none)")
+    ap.add_argument("--out", type=Path, default=Path("out/trade_study"),
+                    help="the tables and the figure (default out/trade_study)")
     ap.add_argument("--workers", type=int, default=None,
                     help="Dask worker processes (default: one per CPU; 0: this process)")
     ap.add_argument("--quick", action="store_true",
