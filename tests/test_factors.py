@@ -1,4 +1,6 @@
 """Every factor's analytic Jacobian against central differences, and the shape guard."""
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
@@ -251,6 +253,9 @@ def test_wrench_jacobian_wrt_true_wrenches():
                     whitener=np.eye(arm.n) / 0.1)
     r, blocks = wrench_residuals(arm, b, q0, S, c, wrench=w)
     assert len(blocks) == 5
+    # without a fixed whitener S moves with the values, which the Jacobians do not follow
+    with pytest.raises(ValueError, match="whitener"):
+        wrench_residuals(arm, replace(b, whitener=None), q0, S, c, wrench=w)
     close(blocks[4], num_vec(lambda x: wrench_residuals(arm, b, q0, S, c, False, wrench=x),
                              w.reshape(-1)))
     close(blocks[0], num_params(lambda a: wrench_residuals(a, b, q0, S, c, False, wrench=w), arm))

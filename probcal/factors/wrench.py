@@ -36,7 +36,8 @@ class WrenchBatch:
     moment_sigma: float
     robust: str | None = None
     robust_k: float = 1.0
-    whitener: np.ndarray | None = None   # (n, n) fixed W with W S W^T = I; None: S at the values
+    whitener: np.ndarray | None = None   # (n, n) fixed W with W S W^T = I; None: S at the
+    #                                      values (residuals only: the Jacobians need it fixed)
 
     @property
     def dim(self) -> int:
@@ -78,6 +79,11 @@ def wrench_residuals(arm, batch: WrenchBatch, q0, sensor2base, c, jacobians=True
     m0 = w_used[:, 3:] @ RF.T + cross(oF[None, :], f0)
     Jw = f0 @ v0.T + m0 @ om.T                                  # (K, n) = (J_F^T w_i)^T
     r = batch.tau - c[None, :] - Jw
+    if batch.whitener is None and jacobians and np.any(batch.wrench_sigma > 0):
+        raise ValueError("WrenchBatch.whitener is None, so S would move with the variables "
+                         "while these Jacobians hold it fixed: set whitener="
+                         "wrench_whitener(...) at the linearization point (probcal.graph "
+                         "does)")
     W = batch.whitener if batch.whitener is not None else \
         wrench_whitener(arm, batch, q0, sensor2base)           # (n, n)
     robust = RobustRows(batch.robust, r @ W.T, batch.robust_k)
