@@ -20,7 +20,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from probcal.classic.cpa import fit_sweep
+from probcal.classic.cpa import fit_sweep, poorly_determined
 from probcal.classic.jmm import jacobian_from_wrenches, jacobian_to_axes, wrench_directions
 from probcal.classic.registration import (initial_open_loop_frames, marker_offset_given_tracker,
                                           marker_rotation_given_tracker)
@@ -209,6 +209,8 @@ def _initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
     for name, tracker, j, pts, q_home in meas.sweeps:
         fit = fit_sweep(pts.xyz, pts.readings, arm.joints[j].type,
                         joint=arm.joints[j].name, file=_circles_file(dataset))
+        if poorly_determined(fit):
+            raise CalibrationError(_circles_file(dataset), poorly_determined(fit))
         C = fit.circle2tracker
         circles[name] = (C, 0.0 if np.isnan(fit.radius) else fit.radius)
         cpa_lines.setdefault(tracker, []).append((j, fit.direction, fit.point, q_home))

@@ -373,7 +373,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         "chi2_measurements_before": chi2_before,
         "chi2_measurements_after": chi2_after,
         "rows_per_method": _rows_per_method(problem),
-        "dof_per_method": _dof_per_method(problem),
+        "dof_per_method": _dof_per_method(problem, dof),
         "position_rms_before": rms_before,
         "position_rms_after": rms_after,
         "iterations": int(iterations),
@@ -419,13 +419,18 @@ def position_rms(meas: Measurements, arm: Arm, trackers: dict, markers: dict,
     return {"open-loop": float(np.sqrt(err2 / count))} if count else {}
 
 
-def _dof_per_method(problem: Problem) -> dict:
-    """Rows per method less the dimensions of each measurement's own latent variables
-    (JMM, n < 6: a trial's lam): the chi-square each method's residuals should show."""
+def _dof_per_method(problem: Problem, total_dof: int | None = None) -> dict:
+    """The chi-square each method's residuals should show. One method: the fit's degrees of
+    freedom ``total_dof`` (its rows less every estimated dimension). Fused: each method's
+    rows less the dimensions of its measurements' own latent variables (JMM's true wrenches
+    and, n < 6, a trial's lam); the shared parameters are not shared out, so each is an
+    upper bound by at most their number (small against the rows of a fused fit)."""
     dof: dict = {}
     for info in problem.factors:
         dim = int(problem.graph.at(info.index).dim())
         dof[info.method] = dof.get(info.method, 0) + dim - info.latent * (dim // info.per_measurement)
+    if len(dof) == 1 and total_dof is not None:
+        return {m: int(total_dof) for m in dof}
     return dict(sorted(dof.items()))
 
 

@@ -497,3 +497,32 @@ def test_cpa_home_readings_of_many_sweeps_within_the_tolerance_of_their_mean():
     ds = simulate(builtin_arm("iiwa14"), ["cpa"], "ideal", 16)
     r = cpa_calibrate(ds)
     assert len(r.fits) == 7
+
+
+def test_the_graph_refuses_a_sweep_whose_axis_it_cannot_linearize(tmp_path, capsys):
+    """A short arc (2 % of the range) or a marker on the swept axis leaves the axis known
+    to several degrees: the linearized covariance would be made up (NEES/dof up to 5860 in
+    an audit), so calibrate refuses the sweep in one line; 10 % of the range passes."""
+    from probcal.calibration import calibrate
+    from probcal.classic.cpa import MAX_AXIS_SIGMA, fit_sweep, poorly_determined
+    from probcal.cli import main
+    from probcal.dataset import write
+    from probcal.simulate import simulate
+    short = simulate("sarcos5", ["cpa"], "ideal", 0, cpa_range=0.02)
+    with pytest.raises(CalibrationError, match=r"sweep j\d: its \d+ points .* give the axis "
+                                               r"direction to .* deg only"):
+        calibrate(short)
+    write(short, tmp_path / "short")
+    assert main(["calibrate", str(tmp_path / "short"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "too poorly for a linearized covariance" in err
+    assert "circles.csv: sweep j" in err
+    assert not (tmp_path / "r").exists()
+    # the gate is the fit's own axis sigma: the 10 % sweeps are inside it
+    ok = simulate("sarcos5", ["cpa"], "ideal", 0, cpa_range=0.1)
+    arm = ok.arm
+    for name, g in ok.circles.groupby("sweep"):
+        fit = fit_sweep(g[["x", "y", "z"]].to_numpy(float) * arm.units.length_scale,
+                        g[name].to_numpy(float) * arm.units.angle_scale)
+        assert fit.axis_sigma < MAX_AXIS_SIGMA and poorly_determined(fit) is None
+    assert calibrate(ok).fit["dof"] > 0

@@ -334,8 +334,9 @@ def test_jmm_through_the_file_format(tmp_path):
 def test_jmm_chi_square_counts_the_measured_wrenches_of_a_six_joint_arm():
     """6 and 7 joints: each trial's true wrench is a variable with a prior at the measured
     one. Those prior rows are measurements: the method's chi-square holds them (whitened)
-    and its dof the trial's n + 6 rows less the 6 true-wrench dims, so consistent data read
-    about 1 per dof (it read 0.28 with the rows left out, 0.39 with them unwhitened)."""
+    and, the only method, its dof is the fit's (the trial's n + 6 rows less the 6
+    true-wrench dims, less the parameters), so consistent data read about 1 per dof (it read
+    0.28 with the rows left out, 0.39 with them unwhitened)."""
     from probcal.arms import builtin_arm
     from probcal.calibration import calibrate
     from probcal.simulate import simulate
@@ -345,7 +346,7 @@ def test_jmm_chi_square_counts_the_measured_wrenches_of_a_six_joint_arm():
         fit = calibrate(ds).fit
         K, n = len(ds.wrenches), 6
         assert fit["rows_per_method"]["jmm"] == K * (n + 6)
-        assert fit["dof_per_method"]["jmm"] == K * n
+        assert fit["dof_per_method"]["jmm"] == fit["dof"] < K * n
         # the method's rows are all the graph's measurements: with the clamp reading's
         # prior at zero cost (the offsets take it up), they make the whole chi-square
         assert fit["chi2_measurements_after"]["jmm"] == pytest.approx(fit["chi2"], rel=1e-6)

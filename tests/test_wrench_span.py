@@ -108,15 +108,16 @@ def test_span_residual_jacobians_against_central_differences():
 
 def test_jmm_dof_counts_the_trials_own_latent_wrench():
     """5 DOF: each trial has n + 6 rows and n latent dims of its own; the per-method dof
-    (what the summary's whitened RMS and the fused reweighting divide by) says so, and on
-    ideal data chi2 / dof is about 1 for JMM."""
+    (what the summary's whitened RMS and the fused reweighting divide by) says so (JMM
+    alone: the fit's dof, its parameters off too), and on ideal data chi2 / dof is about 1
+    for JMM."""
     from probcal.calibration import calibrate
     from probcal.simulate import simulate
     ds = simulate(builtin_arm("sarcos5"), ["jmm"], "ideal", 2, jmm_repeats=10)
     r = calibrate(ds)
     K, n = len(ds.wrenches), ds.arm.n
     assert r.fit["rows_per_method"]["jmm"] == K * (n + 6)
-    assert r.fit["dof_per_method"]["jmm"] == K * 6
+    assert r.fit["dof_per_method"]["jmm"] == r.fit["dof"] < K * 6
     ratio = r.fit["chi2_measurements_after"]["jmm"] / r.fit["dof_per_method"]["jmm"]
     assert 0.8 < ratio < 1.2, ratio
 
@@ -137,7 +138,8 @@ def test_cli_can_turn_the_wrench_model_off(tmp_path):
     fits = [yaml.safe_load((tmp_path / r / "fit.yaml").read_text()) for r in ("a", "b")]
     K = len(ds.wrenches)
     assert [f["rows_per_method"]["jmm"] for f in fits] == [K * 11, K * 11]
-    assert [f["dof_per_method"]["jmm"] for f in fits] == [K * 6, K * 5]
+    assert [f["dof_per_method"]["jmm"] for f in fits] == [f["dof"] for f in fits]
+    assert fits[0]["dof"] > fits[1]["dof"]                 # lam: n = 5 dims; a wrench: 6
 
 
 def test_wrenches_with_parts_that_reach_no_joint_are_not_forced_into_the_range(tmp_path,

@@ -236,6 +236,32 @@ def _sigma(point_sigma, residuals, n_params):
     return float(np.sqrt(np.sum(residuals ** 2) / dof))
 
 
+#: a sweep whose axis direction is known worse than this (rad) is refused by the graph: its
+#: circle factor's linearization no longer holds, so the covariance would be made up
+#: (sarcos5, ideal profile, 12 seeds: sweeps of 10 % of the range, largest axis sigma
+#: 1.8-5.0 deg, NEES/dof 0.7-1.6; of 6 %, 4.5-7.4 deg, NEES/dof 0.9-19, the three above
+#: 7 deg at 1.1, 3.7 and 19; a marker 0.2 mm from the axis, 9.6 deg)
+MAX_AXIS_SIGMA = np.radians(6.0)
+
+
+def poorly_determined(fit: SweepFit, limit: float = MAX_AXIS_SIGMA) -> str | None:
+    """Why the sweep's axis is too uncertain for a linearized covariance (its direction's
+    sigma, from the points' own scatter, above ``limit``), or None."""
+    s = fit.axis_sigma
+    if not np.isfinite(s) or s <= limit:
+        return None
+    if fit.joint_type == "revolute":
+        what = (f"an arc of {np.degrees(fit.span):.3g} deg at {1e3 * fit.radius:.3g} mm from "
+                f"the axis")
+    else:
+        what = f"a travel of {1e3 * fit.span:.3g} mm"
+    return (f"sweep {fit.joint}: its {fit.n_points} points ({what}, scatter "
+            f"{1e3 * fit.sigma:.2g} mm) give the axis direction to {np.degrees(s):.2g} deg "
+            f"only, more than {np.degrees(limit):.3g} deg: too poorly for a linearized "
+            f"covariance (sweep a longer arc, put the marker farther from the axis, or leave "
+            f"the sweep's rows out)")
+
+
 def _check_precision(fit: SweepFit, max_axis_sigma, file):
     if max_axis_sigma is None:
         return fit

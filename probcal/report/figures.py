@@ -115,8 +115,8 @@ def fig_residual_histograms(data):
 
 def _honest_rms(fit: dict, method: str) -> float:
     """The RMS whitened residual of honest noise after the fit: sqrt(dof / rows) of the
-    method (fit.yaml dof_per_method, rows_per_method; below 1 where each measurement has
-    latent variables of its own, JMM's trial wrenches), else 1."""
+    method (fit.yaml dof_per_method, rows_per_method; below 1 by the estimated dimensions,
+    :func:`probcal.solve._dof_per_method`), else 1."""
     rows = (fit.get("rows_per_method") or {}).get(method)
     dof = (fit.get("dof_per_method") or {}).get(method)
     if not rows or dof is None or not 0 < dof < rows:

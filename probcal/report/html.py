@@ -366,10 +366,11 @@ def _fit_section(data, figures) -> str:
     out.append(_table(["method", "residual rows", "χ² before", "χ² after",
                        "√(χ²/dof) before", "√(χ²/dof) after"], rows,
                       ["name", "", "", "", "", ""]))
-    out.append("<p class=\"meta\">dof: the method's rows less the dimensions of each "
-               "measurement's own latent variables (fit.yaml <code>dof_per_method</code>; "
-               "JMM's trial wrenches), so √(χ²/dof) is 1 for honest noise; the histograms' "
-               "RMS divides by the rows.</p>")
+    out.append("<p class=\"meta\">dof (fit.yaml <code>dof_per_method</code>): a single "
+               "method's is the fit's (its rows less every estimated dimension); fused, each "
+               "method's rows less the dimensions of its measurements' own latent variables "
+               "(JMM's trial wrenches), the shared parameters not shared out. So √(χ²/dof) "
+               "is 1 for honest noise; the histograms' RMS divides by the rows.</p>")
     b = fit.get("position_rms_before") or {}
     a = fit.get("position_rms_after") or {}
     if "open-loop" in a:
