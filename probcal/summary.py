@@ -30,6 +30,13 @@ def iteration_caveat(fit: dict) -> str | None:
             "minimum (raise --max-iterations)")
 
 
+def held_by_the_model(reasons: dict, names) -> int:
+    """How many of the held parameters ``names`` the chosen model held (fit.yaml ``held``
+    reasons 'held at nominal by the model ...'), not the data."""
+    return sum(1 for n in names
+               if str(reasons.get(n, "")).startswith("held at nominal by the model"))
+
+
 def _fmt_len(v_m: float, units: Units) -> str:
     """A length (m) as the terminal shows it (:attr:`Units.shown`: mm for an arm in m)."""
     return f"{v_m / units.shown.length_scale:.4g} {units.shown.length}"
@@ -67,8 +74,7 @@ def summary_text(result: Result, units: Units | None = None) -> str:
     held = [n for n in dh.loc[~dh["identifiable"], "name"] if n not in combined]
     joint = [n for n in dh["name"] if n in combined]
     reasons = fit.get("held") or {}
-    by_model = sum(1 for n in held if str(reasons.get(n, "")).startswith("held at nominal by "
-                                                                          "the model"))
+    by_model = held_by_the_model(reasons, held)
     why = "not identifiable from this data" if not by_model else (
         f"{by_model} by the model, {len(held) - by_model} not identifiable from this data")
     lines.append(f"  parameters: {int(dh['identifiable'].sum())} DH estimated, {len(held)} held"

@@ -415,3 +415,37 @@ def test_jmm_residuals_are_drawn_against_their_own_honest_spread(sarcos):
     labels = [t.get_text() for ax in fig.axes if ax.get_legend() for t in
               ax.get_legend().get_texts()]
     assert f"N(0, {sd:.2f}²): dof / rows" in labels and "N(0, 1)" in labels
+
+
+def test_a_rejected_noise_scales_the_bars_and_the_model_held_are_counted(tmp_path, sarcos):
+    """Stated noise five times too small: the chi-square rejects it, so the page's bars and
+    a 'std × s0' column use the fit's s0, as evaluate, predict and compare do; the
+    parameters the flange model held are not called undetermined by the data. A consistent
+    fit's page is unscaled."""
+    data, R = tmp_path / "D", tmp_path / "R"
+    assert main(["simulate", "--arm", "puma560", "--methods", "open-loop", "--seed", "6",
+                 "--poses", "40", "--markers", "2", "--profile", "ideal",
+                 "--out", str(data)]) == 0
+    sensors = read_yaml(data / "sensors.yaml")
+    sensors["poses"]["position_sigma"] /= 5.0
+    write_yaml_atomic(data / "sensors.yaml", sensors)
+    assert main(["calibrate", str(data), "--out", str(R), "--quiet", "--model",
+                 "flange"]) == 0
+    d = collect(R, data)
+    s0 = np.sqrt(d.fit["chi2"] / d.fit["dof"])
+    assert d.fit["p_value"] < 1e-3 and F.std_factor(d.fit) == pytest.approx(s0) and s0 > 3
+    fig = F.fig_parameter_changes(d)
+    assert all(f"σ × s0 ({s0:.3g})" in ax.get_xlabel() for ax in fig.axes)
+    out = tmp_path / "r.html"
+    assert main(["report", str(R), "--out", str(out), "--quiet"]) == 0
+    page = out.read_text(encoding="utf-8")
+    assert '<th class="">std × s0</th>' in page and f"s0 = √(χ²/dof) = {s0:.3g}" in page
+    row = d.parameters[d.parameters["status"] == "estimated"].iloc[0]
+    assert f"<td>{s0 * row['std']:.3g}</td>" in page
+    held = d.fit["held"]
+    by_model = sum(1 for n in d.parameters.loc[d.parameters["status"] == "held", "name"]
+                   if str(held.get(n, "")).startswith("held at nominal by the model"))
+    assert by_model and f"{by_model} are held at nominal by the model chosen" in page
+    # the ideal, consistent sarcos fit: nothing scaled
+    fit = collect(sarcos[1], sarcos[0]).fit
+    assert fit["p_value"] > 1e-3 and F.std_factor(fit) == 1.0

@@ -215,9 +215,23 @@ def fig_position_errors(data):
 OFF_SCALE = 30.0
 
 
+def std_factor(fit: dict) -> float:
+    """What the report multiplies the standard deviations by: the fit's s0 =
+    sqrt(chi2 / dof) when its chi-square rejects the stated noise as too small (p < 0.001,
+    no robust kernel), as evaluate, predict and compare scale; else 1."""
+    chi2, dof, p = fit.get("chi2"), fit.get("dof"), fit.get("p_value")
+    if fit.get("robust") or not dof or dof <= 0 or chi2 is None or p is None:
+        return 1.0
+    if not (p < 1e-3 and chi2 > dof):
+        return 1.0
+    return float(np.sqrt(chi2 / dof))
+
+
 def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
-    """Horizontal error bars of ``value`` +- 2 std, a panel for lengths and one for angles
-    (bars that dwarf the others written at the edge, :data:`OFF_SCALE`)."""
+    """Horizontal error bars of ``value`` +- 2 std (times :func:`std_factor`), a panel for
+    lengths and one for angles (bars that dwarf the others written at the edge,
+    :data:`OFF_SCALE`)."""
+    k = std_factor(data.fit)
     kinds = [k for k in ("length", "angle") if (rows["kind"] == k).any()]
     if not kinds:
         return None
@@ -228,7 +242,7 @@ def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
         r = rows[rows["kind"] == kind]
         s, unit = _display_scale(data, kind)
         v = r[value].to_numpy(float) * s
-        e = 2.0 * r["std"].to_numpy(float) * s
+        e = 2.0 * k * r["std"].to_numpy(float) * s
         y = np.arange(len(r))[::-1]
         outside = np.abs(v) > e
         reach = np.abs(v) + np.nan_to_num(e)
@@ -253,7 +267,8 @@ def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
                             va="center", ha="right" if vi > 0 else "left",
                             xytext=(-8 if vi > 0 else 8, 0), textcoords="offset points")
             note = "; arrows: off the scale"
-        ax.set_xlabel(f"{title} ({unit}), bars ±2σ{note}", fontsize=8)
+        sigma = "σ" if k == 1.0 else f"σ × s0 ({k:.3g})"
+        ax.set_xlabel(f"{title} ({unit}), bars ±2{sigma}{note}", fontsize=8)
         ax.tick_params(axis="x", labelsize=7)
         ax.grid(axis="x", color="#eeeeee")
     return fig

@@ -14,8 +14,8 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from probcal.report.figures import figure_by_name
-from probcal.summary import robust_caveat, tested_noise
+from probcal.report.figures import figure_by_name, std_factor
+from probcal.summary import held_by_the_model, robust_caveat, tested_noise
 
 CSS = """
 :root { --ink: #1d2430; --muted: #5d6778; --line: #dde2ea; --accent: #1f6fb4;
@@ -416,8 +416,10 @@ def _parameters_section(data, figures) -> str:
     p = data.parameters
     has_pd = "prior_dominated" in p
     has_truth = "truth" in p
-    header = ["parameter", "unit", "nominal", "estimate", "change", "std", "identifiable"]
-    classes = ["name", "name", "", "", "", "", "name"]
+    k = std_factor(data.fit)
+    header = ["parameter", "unit", "nominal", "estimate", "change", "std"] + \
+        (["std × s0"] if k != 1.0 else []) + ["identifiable"]
+    classes = ["name", "name", "", "", "", ""] + ([""] if k != 1.0 else []) + ["name"]
     if has_pd:
         header.append("prior-dominated")
         classes.append("name")
@@ -435,8 +437,8 @@ def _parameters_section(data, figures) -> str:
                 group, "Nuisance frames (trackers, markers, force/torque sensor)"))
             rcls.append("")
         row = [_e(r["name"]), _e(r["unit"]), _num(r["nominal"]), _num(r["estimate"]),
-               _num(r["change"], ".4g"), _num(r["std"], ".3g"),
-               STATUS[r["status"]]]
+               _num(r["change"], ".4g"), _num(r["std"], ".3g")] + \
+            ([_num(k * r["std"], ".3g")] if k != 1.0 else []) + [STATUS[r["status"]]]
         if has_pd:
             v = r["prior_dominated"]
             row.append("" if v is None or (isinstance(v, float) and math.isnan(v))
@@ -452,8 +454,12 @@ def _parameters_section(data, figures) -> str:
     out = ['<section id="parameters"><h2>Parameters</h2>',
            f"<p>In the result's units ({_e(data.units.length)}, {_e(data.units.angle)}). "
            "Change is estimate − nominal; std is the standard deviation from the marginal "
-           "covariance. A parameter the data cannot determine is held at its nominal value "
-           "and has no standard deviation (see Identifiability).</p>", body,
+           "covariance (parameters.csv). A parameter the data cannot determine is held at "
+           "its nominal value and has no standard deviation (see Identifiability)."
+           + (f" The fit's chi-square rejects the stated noise (s0 = √(χ²/dof) = {k:.3g}), so "
+              "std × s0 is the uncertainty the residuals support, as evaluate, predict and "
+              "compare scale it; the figure's bars use it." if k != 1.0 else "")
+           + "</p>", body,
            _figure(figure_by_name(figures, "parameter_changes")), "</section>"]
     return "".join(out)
 
@@ -521,10 +527,18 @@ def _identifiability_section(data, figures) -> str:
     p = data.parameters
     dh = p[p["group"] == "dh"]
     n = dh["status"].value_counts()
-    out.append(f"<p>{int(n.get('estimated', 0))} of {len(dh)} DH parameters are identified "
-               f"(estimated, with a standard deviation); {int(n.get('held', 0))} are held at "
-               "their nominal values because the data cannot tell them apart from the "
-               "nuisance frames or from parameters already estimated")
+    n_held = int(n.get("held", 0))
+    by_model = held_by_the_model(held, dh.loc[dh["status"] == "held", "name"])
+    text = (f"<p>{int(n.get('estimated', 0))} of {len(dh)} DH parameters are identified "
+            f"(estimated, with a standard deviation)")
+    if by_model:
+        text += (f"; {by_model} {'is' if by_model == 1 else 'are'} held at nominal by the "
+                 f"model chosen")
+    if n_held - by_model or not by_model:
+        text += (f"; {n_held - by_model} {'is' if n_held - by_model == 1 else 'are'} held at "
+                 f"their nominal values because the data cannot tell them apart from the "
+                 f"nuisance frames or from parameters already estimated")
+    out.append(text)
     if n.get("combined", 0):
         out.append(f"; {int(n['combined'])} are estimated only in combination with a held "
                    "parameter whose effect they absorb (e.g. d between parallel axes), so "
