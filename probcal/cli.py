@@ -23,14 +23,16 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand; ``only``: of that one alone (a known command name:
+    the others' modules, and what they import, are not loaded)."""
     parser = _Parser(
         prog="probcal", description="Robot kinematic calibration with uncertainty.")
     from probcal import __version__
     parser.add_argument("--version", action="version", version=f"probcal {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
+    for name in ((only,) if only in COMMANDS else COMMANDS):
         try:
             module = importlib.import_module(f"probcal.commands.{name.replace('-', '_')}_cmd")
         except ModuleNotFoundError as e:
@@ -66,9 +68,10 @@ def main(argv=None) -> int:
     import os
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    parser = build_parser()
-    args = parser.parse_args(_join_negative_values(list(sys.argv[1:] if argv is None
-                                                        else argv)))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    first = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(first)
+    args = parser.parse_args(_join_negative_values(argv))
     restore = _terminate_as_interrupt()
     try:
         code = _run(args)

@@ -24,7 +24,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 
 @dataclass
@@ -86,6 +85,35 @@ def _unit_columns(A: np.ndarray) -> np.ndarray:
     return A / np.where(norms > 0, norms, 1.0), norms
 
 
+ROW_BLOCK = 2048   # rows per block in _r_factor
+
+
+def _r_factor(A_nuisance: np.ndarray, A_dh: np.ndarray) -> np.ndarray:
+    """The (K, K) R of the QR of ``[A_nuisance, A_dh]`` (m, K), m > K: the same Gram
+    matrix. Row blocks one at a time (no (m, K) copy), each on the columns it touches
+    (a factor's rows touch its own variables only), their R's stacked and reduced by
+    one more QR (tall-skinny QR)."""
+    m, k = A_nuisance.shape
+    K = k + A_dh.shape[1]
+    parts = []
+    for i in range(0, m, ROW_BLOCK):
+        B = np.hstack([A_nuisance[i:i + ROW_BLOCK], A_dh[i:i + ROW_BLOCK]])
+        cols = np.flatnonzero(np.any(B != 0.0, axis=0))
+        if not len(cols):
+            continue
+        Rb = np.linalg.qr(B[:, cols], mode="r")
+        full = np.zeros((Rb.shape[0], K))
+        full[:, cols] = Rb
+        parts.append(full)
+    if not parts:
+        return np.zeros((K, K))
+    S = np.vstack(parts)
+    R = np.linalg.qr(S, mode="r") if S.shape[0] > K else S
+    out = np.zeros((K, K))
+    out[:R.shape[0]] = R
+    return out
+
+
 def find_identifiable(A_nuisance: np.ndarray, A_dh: np.ndarray, tol: float = 1e-7,
                       alias_tol: float = 1e-4, model_columns=()) -> Identifiability:
     """Greedy selection of identifiable DH columns, nuisance columns first.
@@ -97,8 +125,7 @@ def find_identifiable(A_nuisance: np.ndarray, A_dh: np.ndarray, tol: float = 1e-
     """
     k = A_nuisance.shape[1]
     if A_nuisance.shape[0] > 2 * (k + A_dh.shape[1]):
-        R = scipy.linalg.qr(np.hstack([A_nuisance, A_dh]), mode="r", check_finite=False)[0]
-        R = R[:k + A_dh.shape[1]]
+        R = _r_factor(A_nuisance, A_dh)
         A_nuisance, A_dh = R[:, :k], R[:, k:]
     Un, _ = _unit_columns(A_nuisance)
     if Un.shape[1]:

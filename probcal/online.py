@@ -56,7 +56,7 @@ import gtsam
 import numpy as np
 import pandas as pd
 from filterpy.kalman import ExtendedKalmanFilter
-from scipy import stats
+from scipy.special import chdtri
 from scipy.linalg import block_diag
 
 from probcal.dataset import Dataset
@@ -228,7 +228,7 @@ class _Online:
             list(problem.tracker_keys.values()) + list(problem.marker_keys.values())
 
     def _threshold(self, rows: int) -> float:
-        return float(stats.chi2.ppf(self.alarm, rows))
+        return float(chdtri(rows, 1.0 - self.alarm))
 
     def _record(self, rows: int, nis: float) -> Step:
         thr = self._threshold(rows)

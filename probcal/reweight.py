@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy import stats
+from scipy.special import chdtrc
 
 from probcal.graph import Measurements
 
@@ -35,7 +35,7 @@ def noise_scales(chi2: dict, rows: dict, p: float = P_INCONSISTENT) -> dict:
     out = {}
     for method, value in chi2.items():
         n = rows.get(method, 0)
-        if n and stats.chi2.sf(value, n) < p:
+        if n and chdtrc(n, value) < p:
             out[method] = float(np.sqrt(value / n))
     return out
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy.special import chdtrc
 
 from probcal.errors import CalibrationError
 from probcal.graph import InitialValues, Measurements, Problem, build
@@ -369,7 +369,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     fit = {
         "chi2": chi2_total,
         "dof": int(dof),
-        "p_value": float(stats.chi2.sf(chi2_total, dof)) if dof > 0 else float("nan"),
+        "p_value": float(chdtrc(dof, chi2_total)) if dof > 0 else float("nan"),
         "chi2_measurements_before": chi2_before,
         "chi2_measurements_after": chi2_after,
         "rows_per_method": _rows_per_method(problem),

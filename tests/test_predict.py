@@ -211,3 +211,72 @@ def test_a_plan_with_empty_lines_and_repeated_ids(fitted, tmp_path, capsys):
     plan.write_text(f"pose,{names}\n" + "\n".join(rows) + "\n")
     assert main(["predict", str(result), str(plan)]) == 0
     assert "2 of 4 configurations beyond" in capsys.readouterr().out
+
+
+def test_the_analytic_parameter_jacobian_is_the_numerical_one():
+    """parameter_jacobian (analytic, one FK pass) against central differences of the
+    marker position itself, built here from the result's parts: DH (plain, Hayati,
+    prismatic), deflection terms (at the regressor of the readings, as predictions hold
+    it), tracker x..yaw, a point marker's x, y, z, a pose marker (its orientation moves
+    nothing); another tracker's and marker's columns stay zero."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from probcal.model import kinematics as kin
+    from probcal.model.deflection import Deflection
+    from probcal.spatial import make_transform, rpy_to_matrix
+    from random_arms import prism5, random_arm
+    rng = np.random.default_rng(5)
+    fields = prediction.POSE_FIELDS
+
+    def pose(scale):
+        return make_transform(rpy_to_matrix(rng.uniform(-1, 1, 3)), rng.uniform(-scale, scale, 3))
+
+    for arm in (builtin_arm("iiwa14"), prism5(), random_arm(7, rng, hayati=4, prismatic=1)):
+        rev = [j for j in range(arm.n) if not arm.joints[j].is_prismatic][1:3]
+        defl = Deflection(joints=tuple(rev), load_point=np.array([0.05, 0.0, 0.1]),
+                          values=rng.uniform(-0.01, 0.01, 2 * len(rev)),
+                          reference=rng.uniform(-0.1, 0.1, 2 * len(rev)))
+        names = (list(arm.param_names) + [f"tracker.t.{f}" for f in fields]
+                 + [f"tracker.u.{f}" for f in fields] + [f"marker.m.{f}" for f in fields[:3]]
+                 + [f"marker.m2.{f}" for f in fields] + list(defl.names(arm)))
+        res = SimpleNamespace(arm=arm, trackers={"t": pose(1.0), "u": np.eye(4)},
+                              markers={"m": pose(0.1), "m2": pose(0.1)},
+                              marker_is_pose={"m": False, "m2": True}, deflection=defl,
+                              covariance=pd.DataFrame(np.eye(len(names)), names, names),
+                              covariance_all=None)
+        lo = np.where([j.is_prismatic for j in arm.joints], 0.0, -np.pi)
+        hi = np.where([j.is_prismatic for j in arm.joints], 0.3, np.pi)
+        q = rng.uniform(lo, hi, (20, arm.n))
+        D = defl.regressor(arm, q)                         # held at the readings
+
+        def position(a, d, Tt, Tm):
+            return (Tt @ kin.forward(a, d.link_angles(a, q, D)) @ Tm)[:, :3, 3]
+
+        for marker in ("m", "m2"):
+            p, J = prediction.parameter_jacobian(res, q, "t", marker)
+            Tt, Tm = res.trackers["t"], res.markers[marker]
+            np.testing.assert_allclose(p, position(arm, defl, Tt, Tm), atol=1e-12)
+            h = 1e-6
+            for c, name in enumerate(names):
+                def moved(s):
+                    if name in arm.param_names:
+                        params = arm.params.copy()
+                        params[arm.param_names.index(name)] += s
+                        return position(arm.with_params(params), defl, Tt, Tm)
+                    if name in defl.names(arm):
+                        v = defl.values.copy()
+                        v[defl.names(arm).index(name)] += s
+                        return position(arm, replace(defl, values=v), Tt, Tm)
+                    kind, label, field = name.split(".")
+                    if (kind, label) not in (("tracker", "t"), ("marker", marker)):
+                        return p
+                    T = Tt if kind == "tracker" else Tm
+                    xyz, rpy = T[:3, 3].copy(), prediction.matrix_to_rpy(T[:3, :3])
+                    k = fields.index(field)
+                    (xyz if k < 3 else rpy)[k % 3] += s
+                    T2 = make_transform(rpy_to_matrix(rpy), xyz)
+                    return position(arm, defl, T2, Tm) if kind == "tracker" else \
+                        position(arm, defl, Tt, T2)
+                num = (moved(h) - moved(-h)) / (2 * h)
+                np.testing.assert_allclose(J[:, :, c], num, atol=2e-8, err_msg=name)

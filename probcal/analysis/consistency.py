@@ -25,12 +25,12 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy.special import chdtr, chdtri
 
 from probcal.model.arm import Arm
 
 #: probability that a Gaussian error lies within k standard deviations
-SIGMA_PROBABILITY = {k: float(stats.chi2.cdf(k * k, 1)) for k in (1, 2)}
+SIGMA_PROBABILITY = {k: float(chdtr(1, k * k)) for k in (1, 2)}
 
 _TRUE = {"true", "1", "yes"}
 
@@ -131,7 +131,7 @@ def nees_interval(total_dof_list: Sequence[int] | int, level: float = 0.99) -> t
     if not 0.0 < level < 1.0:
         raise ValueError(f"level must be in (0, 1), got {level}")
     a = (1.0 - level) / 2.0
-    return float(stats.chi2.ppf(a, D)), float(stats.chi2.ppf(1.0 - a, D))
+    return float(chdtri(D, 1.0 - a)), float(chdtri(D, a))
 
 
 def sigma_coverage(errors, stds, k: float = 1.0) -> np.ndarray:

@@ -34,31 +34,18 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy.special import chdtr, chdtri
 
 from probcal.errors import CalibrationError
 from probcal.model import kinematics as kin
-from probcal.spatial import cross, make_transform, matrix_to_rpy, rpy_to_matrix
+from probcal.spatial import cross, matrix_to_rpy
 
 SIGMA_LEVELS = (1, 2, 3)
 #: Gaussian probability within k sigma (1-D); the 3-D Mahalanobis shares target the same
-GAUSS_SHARE = {k: float(stats.chi2.cdf(k * k, 1)) for k in SIGMA_LEVELS}
+GAUSS_SHARE = {k: float(chdtr(1, k * k)) for k in SIGMA_LEVELS}
 #: chi-square(3) quantiles with those probabilities
-CHI2_3 = {k: float(stats.chi2.ppf(GAUSS_SHARE[k], 3)) for k in SIGMA_LEVELS}
+CHI2_3 = {k: float(chdtri(3, 1.0 - GAUSS_SHARE[k])) for k in SIGMA_LEVELS}
 POSE_FIELDS = ("x", "y", "z", "roll", "pitch", "yaw")
-
-
-def _pose_from_fields(T: np.ndarray, values: dict) -> np.ndarray:
-    """A 4x4 with some of x, y, z, roll, pitch, yaw replaced."""
-    xyz = T[:3, 3].copy()
-    rpy = matrix_to_rpy(T[:3, :3])
-    for f, v in values.items():
-        k = POSE_FIELDS.index(f)
-        if k < 3:
-            xyz[k] = v
-        else:
-            rpy[k - 3] = v
-    return make_transform(rpy_to_matrix(rpy), xyz)
 
 
 def _predict(arm, base2tracker, marker2last, q) -> np.ndarray:
@@ -81,7 +68,13 @@ def parameter_jacobian(result, q, tracker: str, marker: str, *, step: float = 1e
     """Predicted positions (N, 3) and their Jacobian (N, 3, P) w.r.t. the estimated
     parameters of ``result.covariance`` (in its order, SI) at readings ``q``. Parameters of
     other trackers and markers get zero columns; a deflection parameter moves the joint
-    angles along its regressor column (probcal.model.deflection)."""
+    angles along its regressor column (probcal.model.deflection).
+
+    Analytic (one forward kinematics pass): DH columns from the parameter twists
+    (:func:`probcal.model.kinematics.param_twists`), deflection columns from the joint
+    twists times the regressor, frame columns in closed form (x, y, z a unit column;
+    roll, pitch, yaw through dR of R = Rz(y) Ry(p) Rx(r); a marker's orientation does not
+    move its origin). ``step`` is kept for callers and unused."""
     q, D = link_angles(result, q)
     deflection_names = [] if D is None else result.deflection.names(result.arm)
     if tracker not in result.trackers:
@@ -91,37 +84,55 @@ def parameter_jacobian(result, q, tracker: str, marker: str, *, step: float = 1e
         raise CalibrationError(None, f"the result has no marker {marker!r} "
                                      f"(it has {', '.join(result.markers)})")
     arm, Tt, Tm = result.arm, result.trackers[tracker], result.markers[marker]
-    p0 = _predict(arm, Tt, Tm, q)
+    q = np.atleast_2d(q)
+    F = kin.frames(arm, q)
+    T = F[:, -1]
+    pb = T[:, :3, :3] @ Tm[:3, 3] + T[:, :3, 3]                    # marker in frame 0
+    Rt = Tt[:3, :3]
+    p0 = pb @ Rt.T + Tt[:3, 3]
     names = list(_covariance(result).index)
     index = {n: i for i, n in enumerate(arm.param_names)}
     J = np.zeros((len(q), 3, len(names)))
+    dh = [(c, index[n]) for c, n in enumerate(names) if n in index and n not in deflection_names]
+    if dh:
+        om, v0 = kin.param_twists(arm, q, F)
+        cols = [i for _, i in dh]
+        Jp = kin.point_velocity(om[:, cols], v0[:, cols], pb)      # (N, 3, k), frame 0
+        J[:, :, [c for c, _ in dh]] = Rt @ Jp
+    dfl = [(c, deflection_names.index(n)) for c, n in enumerate(names) if n in deflection_names]
+    if dfl:
+        om, v0 = kin.joint_twists(arm, q, F)
+        Jq = kin.point_velocity(om, v0, pb)                        # (N, 3, n)
+        J[:, :, [c for c, _ in dfl]] = Rt @ (Jq @ D[:, :, [k for _, k in dfl]])
     for c, name in enumerate(names):
-        if name in deflection_names:
-            dq = D[:, :, deflection_names.index(name)] * step
-            d = _predict(arm, Tt, Tm, q + dq) - _predict(arm, Tt, Tm, q - dq)
-        elif name in index:
-            i = index[name]
-            hi, lo = arm.params.copy(), arm.params.copy()
-            hi[i] += step
-            lo[i] -= step
-            d = _predict(arm.with_params(hi), Tt, Tm, q) - _predict(arm.with_params(lo), Tt, Tm, q)
+        if name in index or name in deflection_names:
+            continue
+        kind, label, field = _frame_parameter(name)
+        if (kind, label) not in (("tracker", tracker), ("marker", marker)):
+            continue
+        k = POSE_FIELDS.index(field)
+        if kind == "marker":
+            if k < 3:
+                J[:, :, c] = T[:, :3, k] @ Rt.T                      # Rt R0n e_k
+            continue                                                # orientation: 0
+        if k < 3:
+            J[:, k, c] = 1.0
         else:
-            kind, label, field = _frame_parameter(name)
-            if (kind, label) not in (("tracker", tracker), ("marker", marker)):
-                continue
-            T = Tt if kind == "tracker" else Tm
-            base = T[:3, 3] if field in POSE_FIELDS[:3] else matrix_to_rpy(T[:3, :3])
-            v = float(base[POSE_FIELDS.index(field) % 3])
-            Th = _pose_from_fields(T, {field: v + step})
-            Tl = _pose_from_fields(T, {field: v - step})
-            if kind == "marker" and not result.marker_is_pose.get(marker, False):
-                Th[:3, :3] = Tl[:3, :3] = T[:3, :3]                 # a point marker
-            if kind == "tracker":
-                d = _predict(arm, Th, Tm, q) - _predict(arm, Tl, Tm, q)
-            else:
-                d = _predict(arm, Tt, Th, q) - _predict(arm, Tt, Tl, q)
-        J[:, :, c] = d / (2.0 * step)
+            J[:, :, c] = pb @ _rpy_derivative(Tt[:3, :3], k - 3).T
     return p0, J
+
+
+def _rpy_derivative(R: np.ndarray, k: int) -> np.ndarray:
+    """dR/d(roll, pitch, yaw)[k] of R = Rz(y) Ry(p) Rx(r) at R's own roll, pitch, yaw."""
+    from probcal.spatial import rot_x, rot_y, rot_z, skew
+    r, p, y = matrix_to_rpy(R)
+    Rz, Ry, Rx = rot_z(y), rot_y(p), rot_x(r)
+    e = np.eye(3)
+    if k == 0:
+        return Rz @ Ry @ Rx @ skew(e[0])
+    if k == 1:
+        return Rz @ Ry @ skew(e[1]) @ Rx
+    return skew(e[2]) @ Rz @ Ry @ Rx
 
 
 def _covariance(result) -> pd.DataFrame:
@@ -175,7 +186,7 @@ def predict_positions(result, poses: pd.DataFrame, *, sensors=None,
     for (tracker, marker), rows in poses.groupby(["tracker", "marker"], sort=False):
         q = rows[arm.joint_names].to_numpy(float)
         p, J = parameter_jacobian(result, q, str(tracker), str(marker))
-        C = np.einsum("nip,pq,njq->nij", J, cov, J)
+        C = (J @ cov) @ np.swapaxes(J, 1, 2)           # J cov J^T (BLAS, not a 3-operand einsum)
         if include_noise and sensors is not None:
             C = C + noise_covariance(result, q, str(tracker), str(marker),
                                      sensors.poses["position_sigma"], sensors.joint_sigmas(arm))
@@ -291,7 +302,7 @@ def plot_coverage(tables: dict, path, title: str = "") -> Path:
     a1.set_ylabel("actual error norm (mm)")
     a1.set_title("dashed: 68 / 95 / 99.7 % radius (isotropic C)", fontsize=9)
     r = np.linspace(0, max(6.0, a2.get_xlim()[1]), 200)
-    a2.plot(r, stats.chi.cdf(r, 3), color="k", lw=1.5, label="chi(3): a right covariance")
+    a2.plot(r, chdtr(3, r ** 2), color="k", lw=1.5, label="chi(3): a right covariance")
     a2.set_xlabel("Mahalanobis distance sqrt(e^T C^-1 e)")
     a2.set_ylabel("share of held-out errors")
     a2.legend(fontsize=8)
@@ -518,7 +529,7 @@ def predict_configurations(result, q, *, tracker: str | None = None, markers=Non
     out = []
     for marker in markers:
         p, J = parameter_jacobian(result, q, tracker, marker)
-        C_cal = np.einsum("nip,pq,njq->nij", J, cov, J)
+        C_cal = (J @ cov) @ np.swapaxes(J, 1, 2)
         C = C_cal + float(variance_factor) ** 2 * (
             noise_covariance(result, q, tracker, marker, 0.0, joint_sigma))
         block = pd.DataFrame({"row": np.arange(len(q)), "pose": ids, "tracker": tracker,

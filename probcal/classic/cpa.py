@@ -26,8 +26,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial import cKDTree
 
 from probcal.errors import CalibrationError
 from probcal.model import kinematics as kin
@@ -135,6 +133,7 @@ def _check_inputs(points, readings, joint, file, minimum):
         raise CalibrationError(file, f"{where}: {len(points)} points; a "
                                f"{'circle' if minimum == 3 else 'line'} needs at least {minimum}")
     spread = np.ptp(points, axis=0).max()
+    from scipy.spatial import cKDTree
     pairs = cKDTree(points).query_pairs(max(spread, 1e-300) * _IDENTICAL_TOL)
     if spread == 0.0 or pairs:
         i, j = sorted(min(pairs)) if pairs else (0, 1)
@@ -187,6 +186,7 @@ def _geometric_circle(xy, centre, radius):
         rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-300)
         return np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(xy))])
 
+    from scipy.optimize import least_squares
     sol = least_squares(fun, np.array([*centre, radius]), jac=jac, method="lm",
                         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
     return sol.x[:2], float(abs(sol.x[2]))

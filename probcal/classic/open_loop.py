@@ -37,7 +37,6 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 import scipy.linalg
-from scipy.optimize import least_squares
 
 from probcal.classic.registration import (initial_open_loop_frames, marker_offset_given_tracker,
                                           marker_rotation_given_tracker)
@@ -528,6 +527,7 @@ class OpenLoopLSQ:
             raise ValueError(f"robust must be None or one of {ROBUST_LOSSES}, got {self.robust!r}")
         if self.robust is not None and method == "lm":
             raise ValueError("method 'lm' does not support a robust loss; use 'trf'")
+        from scipy.optimize import least_squares
         sol = least_squares(
             lambda x: prob.evaluate(full(x), False)[0],
             z0[idx], jac=lambda x: prob.evaluate(full(x), True)[1][:, idx],
