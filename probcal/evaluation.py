@@ -109,7 +109,9 @@ class Evaluation:
             tables = {"inside the calibrated ranges": e[e["outside_range"] == ""],
                       "outside them": e[e["outside_range"] != ""]}
         else:
-            tables = {"held-out positions": e}
+            # the dataset's name: it may be held out or the one fitted on
+            tables = {f"positions of {Path(self.dataset).name}" if self.dataset is not None
+                      else "positions": e}
         return prediction.plot_coverage(tables, path, title=f"{title}\n{self.uncertainty_label()}"
                                         if title else self.uncertainty_label())
 

@@ -535,8 +535,8 @@ def plot_table5(results, path, title: str = "") -> Path:
                         continue
                     x = i + (j - 0.5) * 0.36
                     color = f"C{j}"
-                    ax.bar(x, v.mean(), width=0.32, color=color, alpha=0.35,
-                           label=est if i == 0 else None)
+                    ax.hlines(v.mean(), x - 0.15, x + 0.15, color=color, lw=2.5,
+                              label=f"{est} (mean)" if i == 0 else None)   # log axis: no bars
                     jitter = np.linspace(-0.08, 0.08, len(v)) if len(v) > 1 else [0.0]
                     ax.scatter(x + np.asarray(jitter), v, s=10, color=color,
                                marker=MARKERS[est], zorder=3)
@@ -550,8 +550,8 @@ def plot_table5(results, path, title: str = "") -> Path:
             ax.set_title(name, fontsize=10)
             ax.grid(axis="y", which="both", alpha=0.3)
     axes[0, 0].legend(fontsize=8, loc="upper left")
-    fig.suptitle(title or f"Table 5 over {len(results)} seed(s): each point a seed, bars the "
-                          f"means")
+    fig.suptitle(title or f"Table 5 over {len(results)} seed(s): each point a seed, the short "
+                          f"lines the means")
     fig.tight_layout()
     return save_png_atomic(fig, path)
 

@@ -203,6 +203,7 @@ def plot(summary, out: Path, base_poses: int = 250) -> list[Path]:
                 ax.axvline(DEFAULTS.get(sweep, base_poses), color="0.6", lw=0.8)
             ax.set_xscale("log")
             ax.set_yscale("log")
+            _plain_log_ticks(ax, sorted(s["value"].unique()))
             ax.set_xlabel(label)
             ax.set_ylabel(f"{q} ({unit}), RMS over seeds")
             ax.grid(True, which="both", alpha=0.3)
@@ -214,6 +215,22 @@ def plot(summary, out: Path, base_poses: int = 250) -> list[Path]:
         files.append(out / f"trade_{sweep}.png")
         save_png_atomic(fig, files[-1], dpi=120)
     return files
+
+
+def _plain_log_ticks(ax, xvalues) -> None:
+    """Log axes labelled as plain numbers: x at the sweep's values (at most 8 labelled), y at
+    1, 2, 5 of each decade when it spans two decades or less, else the decades."""
+    from matplotlib.ticker import FixedLocator, FormatStrFormatter, LogLocator, NullFormatter
+    step = max(1, -(-len(xvalues) // 8))
+    ax.xaxis.set_major_locator(FixedLocator(xvalues[::step]))
+    ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    lo, hi = ax.get_ylim()
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    if lo > 0 and hi / lo <= 100.0:
+        ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    ax.tick_params(labelsize=8)
 
 
 def positive_int(text: str) -> int:

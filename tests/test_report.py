@@ -449,3 +449,15 @@ def test_a_rejected_noise_scales_the_bars_and_the_model_held_are_counted(tmp_pat
     # the ideal, consistent sarcos fit: nothing scaled
     fit = collect(sarcos[1], sarcos[0]).fit
     assert fit["p_value"] > 1e-3 and F.std_factor(fit) == 1.0
+
+
+def test_page_numbers_read_right():
+    """A rounded zero has no sign, a correlation that rounds to +-1 keeps the digits that
+    say it is not, and a p-value that underflowed is 'below 1e-300', not 0."""
+    from probcal.report import html as H
+    assert H._num(-1e-9, ".3g") == "-1e-09" and H._num(-0.0) == "0"
+    assert H._num(-0.0001, ".2f") == "0.00"
+    assert H._correlation(-0.99996) == "-0.99996" and H._correlation(0.5) == "+0.500"
+    assert H._correlation(1.0) == "+1.000"
+    assert H._p(0.0) == "p &lt; 1e-300" and H._p(0.204) == "p = 0.204"
+    assert H._pairs(1) == "1 pair"

@@ -322,7 +322,11 @@ class Comparison:
                 "aligned" if pos["aligned"] else "frame 0"))
             a2.set_ylabel(f"postures (of {len(g)})")
             a2.legend(fontsize=8)
-            a2.set_title(pos["source"], fontsize=8)
+            apart = next((n for n in self.notes if n.startswith("not compared but "
+                                                                 "different")), None)
+            a2.set_title(pos["source"] + ("\nthe gap includes parameters not compared but "
+                                          "different (the terminal names them)"
+                                          if apart else ""), fontsize=8)
         fig.suptitle(title or f"{self.b} (B) against {self.a} (A)", fontsize=10)
         fig.tight_layout()
         return save_png_atomic(fig, path)

@@ -430,7 +430,7 @@ class Forecast:
             ax.plot(x, 1e3 * g["sigma_calibration"], ":", lw=0.8, color=color)
             out = outside[g.index.to_numpy()]
             if out.any():
-                ax.plot(x[out], 1e3 * g["sigma"].to_numpy()[out], "x", color="tab:red", ms=7,
+                ax.plot(x[out], 1e3 * g["sigma"].to_numpy()[out], "x", color="black", ms=7,
                         label="beyond the calibrated ranges" if k == 0 else None)
         from matplotlib.ticker import MaxNLocator
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))

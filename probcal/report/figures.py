@@ -184,6 +184,7 @@ def _log_ticks(ax) -> None:
     else:                                        # 2 and 5 of each decade, labelled
         ax.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
         ax.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))   # 1, not 10^0, beside 2
     ax.tick_params(axis="y", which="both", labelsize=7)
 
 

@@ -94,7 +94,10 @@ def _num(v, fmt: str = ".6g") -> str:
         return _e(v)
     if math.isnan(f):
         return ""
-    return format(f, fmt)
+    out = format(f, fmt)
+    if out.startswith("-") and float(out) == 0.0:     # -0, -0.000: a rounded zero
+        out = out[1:]
+    return out
 
 
 def _verdict(p, noise: str = "the stated noise") -> tuple[str, str]:
@@ -182,7 +185,7 @@ def _cards(data) -> str:
         else:
             text, cls = _verdict(fit.get("p_value"), tested_noise(fit))
             cards.append(("χ² test", f"{_num(fit['chi2'], '.1f')} / {fit['dof']} dof",
-                          f'p = {_num(fit.get("p_value"), ".3g")}: '
+                          f'{_p(fit.get("p_value"))}: '
                           f'<span class="{cls}">{_e(text)}</span>'))
     b = (fit.get("position_rms_before") or {}).get("open-loop")
     a = (fit.get("position_rms_after") or {}).get("open-loop")
@@ -215,7 +218,7 @@ def _cards(data) -> str:
         _, cls = _verdict(t["p_value"])
         cards.append(("against truth", f"{t['within_2sigma']}/{t['n']} within 2σ",
                       f'<span class="{cls}">NEES {t["nees"]:.1f} on {t["dof"]} '
-                      f'(p = {t["p_value"]:.3g})</span>'))
+                      f'({_p(t["p_value"])})</span>'))
     return '<div class="cards">' + "".join(
         f'<div class="card"><div class="label">{_e(l)}</div><div class="value">{v}</div>'
         f'<div class="sub">{s}</div></div>' for l, v, s in cards) + "</div>"
@@ -343,7 +346,7 @@ def _fit_section(data, figures) -> str:
                    "distribution and its p-value in fit.yaml means nothing.</p>")
     else:
         out.append(f"<p>χ² = {_num(fit['chi2'], '.2f')} on {fit.get('dof')} degrees of "
-                   f"freedom, p = {_num(fit.get('p_value'), '.3g')}: "
+                   f"freedom, {_p(fit.get('p_value'))}: "
                    f"<b class=\"{cls}\">{_e(text)}</b>. The χ² sums every whitened residual "
                    "squared (measurements, joint-reading priors and any DH prior); under the "
                    "stated sensor noise it follows a χ² distribution with the degrees of "
@@ -460,7 +463,9 @@ def _parameters_section(data, figures) -> str:
               "std × s0 is the uncertainty the residuals support, as evaluate, predict and "
               "compare scale it; the figure's bars use it." if k != 1.0 else "")
            + "</p>", body,
-           _figure(figure_by_name(figures, "parameter_changes")), "</section>"]
+           _figure(figure_by_name(figures, "parameter_changes"))
+           or "<p>No DH parameter was estimated (the model holds them all), so there is "
+              "no figure of changes.</p>", "</section>"]
     return "".join(out)
 
 
@@ -559,7 +564,7 @@ def _identifiability_section(data, figures) -> str:
                    "them (in the parameter table or the figure of changes) is a trade within "
                    "the pair, not a correction of the arm on its own.</p>")
         out.append(_table(["parameter", "trades with", "r"],
-                          [[_e(r.parameter), _e(r.other), _num(r.r, "+.4f")]
+                          [[_e(r.parameter), _e(r.other), _correlation(r.r)]
                            for r in pairs.itertuples()], ["name", "name", ""]))
     if "prior_dominated" in p:
         dom = p.loc[p["prior_dominated"].fillna(False).astype(bool), "name"].tolist()
@@ -587,7 +592,8 @@ def _correlation_section(data, figures) -> str:
         k = int(np.nanargmax(off))
         i, j = iu[0][k], iu[1][k]
         out.append(f"<p>Strongest correlation: {_e(c.index[i])} with {_e(c.columns[j])}, "
-                   f"{vals[i, j]:+.3f}. {_pairs(int(np.sum(off > 0.9)))} exceed 0.9 in "
+                   f"{_correlation(vals[i, j])}. {_pairs(int(np.sum(off > 0.9)))} "
+                   f"{'exceeds' if int(np.sum(off > 0.9)) == 1 else 'exceed'} 0.9 in "
                    "magnitude.</p>")
     out.append(_figure(figure_by_name(figures, "correlation")))
     out.append("</section>")
@@ -605,7 +611,7 @@ def _truth_section(data, figures) -> str:
                    f"{t.get('what', 'DH parameters')} lie within "
                    f"2σ of the truth (about 95 % expected). Normalized estimation error "
                    f"squared eᵀC⁻¹e = {t['nees']:.2f} on {t['dof']} parameters, "
-                   f"p = {t['p_value']:.3g}: <b class=\"{cls}\">{_e(text)}</b> (the "
+                   f"{_p(t['p_value'])}: <b class=\"{cls}\">{_e(text)}</b> (the "
                    "covariance is tested here, not just the fit).</p>")
     p = data.parameters
     held = p[(p["group"] == "dh") & (p["status"] == "held") & p["truth"].notna()]
@@ -664,6 +670,23 @@ def _page(data, figures, version) -> str:
             f"<title>probcal report: {_e(data.arm_name)}</title><style>{CSS}</style>"
             f"<script>{SCRIPT}</script></head>\n<body><main>\n" + "\n".join(body)
             + "\n</main></body></html>\n")
+
+
+def _p(v) -> str:
+    """'p = 0.204', or 'p < 1e-300' for a p-value that underflowed to 0."""
+    if v is not None and not (isinstance(v, float) and math.isnan(v)) and float(v) == 0.0:
+        return "p &lt; 1e-300"
+    return f"p = {_num(v, '.3g')}"
+
+
+def _correlation(r: float) -> str:
+    """A correlation to 3 decimals, or to the digits that keep it off +-1 when it rounds
+    there (-0.99996, not -1.000)."""
+    for digits in range(3, 9):
+        text = f"{r:+.{digits}f}"
+        if abs(float(text)) < 1.0 or abs(r) == 1.0:
+            return text
+    return f"{r:+.8f}"
 
 
 def _pairs(n: int) -> str:

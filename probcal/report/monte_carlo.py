@@ -76,7 +76,8 @@ def monte_carlo_figure(summary: pd.DataFrame, title: str = ""):
     if good.any():
         d = int(pd.Series(dof[good]).mode().iloc[0])
         same = good & (dof == d)
-        ax3.hist(nees[same], bins=20, density=True, color="tab:blue", alpha=0.6,
+        bins = int(np.clip(np.sqrt(same.sum()), 5, 40))     # ~sqrt(n): 16 trials, 5 bins
+        ax3.hist(nees[same], bins=bins, density=True, color="tab:blue", alpha=0.6,
                  label=f"{int(same.sum())} trials with {d} dof")
         xs = np.linspace(0, max(float(nees[same].max()), stats.chi2.ppf(0.999, d)), 200)
         ax3.plot(xs, stats.chi2.pdf(xs, d), color="black", lw=1.2, label=f"χ²({d})")
