@@ -8,7 +8,9 @@ Every model is a dataclass of its parameters (SI: m, rad, N, N m) with
   from the Generator passed in (on the first ``measure`` or by ``draw_systematic(rng)``),
   kept in ``systematic_`` and reused by every later reading.
 
-Numbers (the seed paper, Hollerbach et al. 1993, unless marked otherwise):
+Numbers, unless marked otherwise, as the project brief quotes the seed paper (Hollerbach et
+al. 1993, whose experimental section was not read: docs/seed_paper.md lists them as brief,
+unverified); the makers' data sheets agree with the Optotrak 3020, Bird and F/T figures:
 - Optotrak 3020: accuracy 0.1 mm in x, y and 0.15 mm in z (depth, the tracker frame's z);
   200 samples averaged per reading. The seed gives one figure per axis; we read it as the
   RMS error of one sample and split its variance evenly (our choice) between a random part
@@ -37,7 +39,9 @@ Numbers (the seed paper, Hollerbach et al. 1993, unless marked otherwise):
   (a fixed compliance per joint; the largest deflection is U(0.5, 1) x 1 deg, our choice;
   1 mm for a prismatic joint).
 - Modern: a laser tracker with 15 um + 6 um/m (per axis; split evenly between random and
-  systematic as for the Optotrak; 0.01 deg per part for a 6-DOF probe, our choice),
+  systematic as for the Optotrak; 0.01 deg per part for a 6-DOF probe, our choice; the
+  makers state it as a maximum permissible error, about 2 sigma, so as an RMS it is about
+  twice pessimistic),
   400,000-count encoders (rounding; systematic one-per-revolution eccentricity error of
   10 arcsec; linear joints 1 um counts and a 10 ppm scale error: our choices), a modern
   F/T sensor sized like an ATI Delta SI-660-60 (660/660/1980 N, 60 N m; 1 % coupling

@@ -486,17 +486,29 @@ def print_parameter_tables(results, first_table: int = 2):
 # --- verdicts ---------------------------------------------------------------------------
 def verdicts(table: pd.DataFrame, results, field: str = "psi") -> list[tuple[str, bool]]:
     """The must-show checks on ``field`` ('psi' parameters, 'endpoint'): the paper's ranking
-    on psi_l (per estimator) and graph no worse than classic per method (paired over
-    seeds: mean difference <= 2 standard errors)."""
+    on psi_l (per estimator: each neighbouring pair of the paper's order paired over seeds,
+    reproduced when every worse-minus-better mean is above 2 standard errors, NOT when one
+    is below -2, otherwise not resolved by these seeds) and graph no worse than classic per
+    method (paired over seeds: mean difference <= 2 standard errors)."""
     out = []
     label = "psi_l" if field == "psi" else "endpoint psi_l"
     mean = {(r.method, r.estimator): r.psi_l_mm for _, r in table.iterrows()}
     for est in ("classic", "graph"):
         order = sorted(METHODS, key=lambda m: mean[(m, est)])
-        ok = tuple(order) == PAPER_ORDER
         text = " < ".join(f"{m} {mean[(m, est)]:.3g}" for m in order)
+        pairs = []
+        for better, worse in zip(PAPER_ORDER, PAPER_ORDER[1:]):
+            d = np.array([r[field][(worse, est)][0] - r[field][(better, est)][0]
+                          for r in results])
+            se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("inf")
+            pairs.append((f"{worse} - {better} {d.mean():+.3g} +- {se:.2g} mm",
+                          d.mean() > 2 * se, d.mean() < -2 * se))
+        ok = all(p[1] for p in pairs)
+        verdict = ("reproduced" if ok else "NOT reproduced" if any(p[2] for p in pairs)
+                   else f"not resolved by {len(results)} seed(s)")
         out.append((f"ranking on {label} ({est}): {text} mm; paper: "
-                    f"{' < '.join(PAPER_ORDER)}: {'reproduced' if ok else 'NOT reproduced'}", ok))
+                    f"{' < '.join(PAPER_ORDER)}: {verdict} (paired: "
+                    f"{'; '.join(p[0] for p in pairs)})", ok))
     for m in METHODS:
         for k, unit in ((0, "psi_l mm"), (1, "psi_a deg")):
             d = np.array([r[field][(m, "graph")][k] - r[field][(m, "classic")][k]

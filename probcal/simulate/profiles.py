@@ -14,8 +14,8 @@
   modern F/T sensor; no servo deflection (a stiff modern position servo).
   ``sensors.yaml`` states the random parts only.
 
-The RVDT linearity, an assumption (docs/methods.md). The seed gives the RVDTs a 2 %
-full-scale linearity. Read literally (full scale = the joint's range, the error a smooth
+The RVDT linearity, an assumption (docs/methods.md). The project brief quotes the seed as
+giving the RVDTs a 2 % full-scale linearity (unverified: docs/seed_paper.md). Read literally (full scale = the joint's range, the error a smooth
 P2..P4 curve of that peak, nothing calibrated: ``sarcos1993-literal``), a 180 deg joint is
 off by up to 3.6 deg (0.7-1.6 deg RMS): open-loop marker residuals of about 15 mm RMS on
 sarcos5 with a 0.1 mm Optotrak and, from the reading at the clamped configuration alone,
