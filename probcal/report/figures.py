@@ -51,6 +51,8 @@ def _display_scale(data, kind: str) -> tuple[float, str]:
     """Factor from the file unit of ``kind`` to the display unit (mm or deg), and its name."""
     if kind == "length":
         return data.units.length_scale * 1e3, "mm"
+    if kind == "compliance":                     # a deflection's angle per metre of moment
+        return data.units.angle_scale / data.units.length_scale * 180.0 / np.pi, "deg/m"
     return data.units.angle_scale * 180.0 / np.pi, "deg"
 
 
@@ -233,7 +235,7 @@ def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
     lengths and one for angles (bars that dwarf the others written at the edge,
     :data:`OFF_SCALE`)."""
     k = std_factor(data.fit)
-    kinds = [k for k in ("length", "angle") if (rows["kind"] == k).any()]
+    kinds = [k for k in ("length", "angle", "compliance") if (rows["kind"] == k).any()]
     if not kinds:
         return None
     n = max((rows["kind"] == k).sum() for k in kinds)
@@ -277,7 +279,7 @@ def _errorbar_panels(data, rows: pd.DataFrame, value: str, title: str):
 
 def fig_parameter_changes(data):
     p = data.parameters
-    rows = p[(p["group"] == "dh") & p["identifiable"]]
+    rows = p[p["group"].isin(("dh", "deflection")) & p["identifiable"]]
     return _errorbar_panels(data, rows, "change", "estimate − nominal") if len(rows) else None
 
 
@@ -371,8 +373,9 @@ FIGURES = (
      "(sensors.yaml's, or as rescaled for fused methods: fit.yaml noise_scale; with a "
      "robust kernel, twice the robust cost, shown for scale only: no test).",
      fig_chi_square),
-    ("parameter_changes", "Change of each estimated DH parameter",
-     "Estimate − nominal with ±2σ bars, in mm and degrees; red: the bar does not reach "
+    ("parameter_changes", "Change of each estimated DH parameter and deflection term",
+     "Estimate − nominal with ±2σ bars, in mm and degrees (a joint deflection's nominal is 0: "
+     "its backlash with the angles, its compliance in deg per metre of moment arm); red: the bar does not reach "
      "zero, a significant correction (unless the parameter trades with another: "
      "Identifiability, strongly correlated estimates); blue: within 2σ of zero. A change "
      "30 times the typical one is an arrow at the edge with its value written.",
