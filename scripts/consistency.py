@@ -221,17 +221,29 @@ def plot(df, table, params, out: Path) -> list[Path]:
         x = np.arange(len(p))
         ax.fill_between(x, p["ratio_lo"], p["ratio_hi"], color="0.85",
                         label="95 % band (consistent)")
-        ax.plot(x, p["reported_over_empirical"], "o", label="reported / empirical")
-        ax.plot(x, p["reported_over_crb"], "s", mfc="none", label="reported / CRB")
+        r = p["reported_over_empirical"].to_numpy(float)
+        out_of_band = (r < p["ratio_lo"].to_numpy(float)) | (r > p["ratio_hi"].to_numpy(float))
+        ax.plot(x[~out_of_band], r[~out_of_band], "o", color="tab:blue",
+                label="reported / empirical")
+        if out_of_band.any():
+            ax.plot(x[out_of_band], r[out_of_band], "o", color="tab:red",
+                    label="... outside the band")
+        ax.plot(x, p["reported_over_crb"], "s", mfc="none", color="tab:orange",
+                label="reported / CRB")
         ax.axhline(1.0, color="k", lw=0.8)
         ax.set_xticks(x, p["name"], rotation=60, fontsize=7)
         ax.set_ylabel("std ratio")
         ax.set_title(ms, fontsize=9)
         top = max(1.2, float(np.nanmax(p[["ratio_hi", "reported_over_empirical",
-                                           "reported_over_crb"]].to_numpy())) + 0.12)
+                                           "reported_over_crb"]].to_numpy())) + 0.3)  # legend room
         ax.set_ylim(min(0.8, float(np.nanmin(p[["ratio_lo", "reported_over_empirical",
-                                                "reported_over_crb"]].to_numpy())) - 0.05), top)
-    axes[0][0].legend(fontsize=7, loc="upper left", ncol=3)
+                                                "reported_over_crb"]].to_numpy())) - 0.1), top)
+    entries = {}                                   # every panel's entries, once, on top
+    for ax in axes[:, 0]:
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, h)
+    axes[0][0].legend(list(entries.values()), list(entries), fontsize=7, loc="upper left",
+                      ncol=4)
     fig.tight_layout()
     files.append(out / "std_ratios.png")
     save_png_atomic(fig, files[-1], dpi=120)
