@@ -207,8 +207,9 @@ def _initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
     circles = {}
     cpa_lines: dict = {}
     for name, tracker, j, pts, q_home in meas.sweeps:
-        fit = fit_sweep(pts.xyz, pts.readings, arm.joints[j].type,
-                        joint=arm.joints[j].name, file=_circles_file(dataset))
+        # named by the batch's label: 'j3', or 'j3/tracker/m2' when j3 has several markers
+        fit = fit_sweep(pts.xyz, pts.readings, arm.joints[j].type, joint=name,
+                        file=_circles_file(dataset))
         if poorly_determined(fit):
             raise CalibrationError(_circles_file(dataset), poorly_determined(fit))
         C = fit.circle2tracker
