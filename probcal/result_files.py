@@ -260,6 +260,7 @@ _FIT_MAPS = {
     "chi2_measurements_before": dict(minimum=0), "chi2_measurements_after": dict(minimum=0),
     "chi2_measurements_before_scaled": dict(minimum=0),
     "rows_per_method": dict(integer=True, minimum=0), "dof_per_method": dict(integer=True),
+    "redundancy_per_method": dict(),
     "position_rms_before": dict(minimum=0), "position_rms_after": dict(minimum=0),
     "noise_scale": dict(positive=True), "seconds": dict(nan_ok=True),
     "joint_noise": dict(minimum=0),

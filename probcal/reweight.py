@@ -5,8 +5,11 @@ residuals are far larger than that (systematic errors the file does not state, s
 1993 Bird's distortion field), fusing it at its stated weight would let it pull the shared DH
 parameters away from what the better methods determine. After a first solve, a method whose
 chi-square is inconsistent with its stated noise (``p < 0.001``, only ever too large) has every
-sigma of its measurements scaled by ``sqrt(chi2 / rows)`` and the problem is solved again
-(Helmert's variance component estimation, a few rounds). Methods whose noise is stated right
+sigma of its measurements scaled by ``sqrt(chi2 / r)`` and the problem is solved again
+(Helmert's variance component estimation, a few rounds). ``r`` is the method's redundancy
+(``fit.yaml: redundancy_per_method``, :func:`probcal.solve.redundancy_per_method`): its rows
+less its own latents and its share of the estimated parameters; the functions below call it
+``rows``. Methods whose noise is stated right
 are left alone, so consistent data are never reweighted.
 
 Each round re-estimates every scaled method's factor from its residuals under the current

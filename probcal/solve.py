@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 import pandas as pd
+import scipy.linalg
 from scipy.special import chdtrc
 
 from probcal.errors import CalibrationError
@@ -363,6 +364,12 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     dof = (m + reading_prior_rows + gauge_rows + dh_prior_rows - sum(problem.dims.values())
            - profiled)
     chi2_total = float(optimizer.error() * 2.0)
+    t_red = time.perf_counter()
+    dof_pm = _dof_per_method(problem, dof)
+    # one method: the fit's dof; fused: each method's redundancy (its share of the dof)
+    redundancy = {m: float(dof) for m in dof_pm} if len(dof_pm) == 1 else \
+        redundancy_per_method(problem, values)
+    t_red = time.perf_counter() - t_red
     rms_before = position_rms(meas, init.arm, init.trackers, init.markers,
                               deflection=meas.deflection)
     rms_after = position_rms(meas, cal_arm, trackers, markers, deflection=deflection)
@@ -373,7 +380,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
         "chi2_measurements_before": chi2_before,
         "chi2_measurements_after": chi2_after,
         "rows_per_method": _rows_per_method(problem),
-        "dof_per_method": _dof_per_method(problem, dof),
+        "dof_per_method": dof_pm,
+        "redundancy_per_method": redundancy,
         "position_rms_before": rms_before,
         "position_rms_after": rms_after,
         "iterations": int(iterations),
@@ -390,7 +398,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
                  **(meas.deflection.held if meas.deflection is not None else {}),
                  **ident.model_reasons(arm.param_names)},
         "seconds": {"identifiability": t_ident - t0, "optimize": t_opt - t_ident,
-                    "covariance": t_cov - t_opt, "total": time.perf_counter() - t0},
+                    "covariance": t_cov - t_opt, "redundancy": t_red,
+                    "total": time.perf_counter() - t0},
     }
     torque_offset = None
     for k, label, _ in problem.nuisance_keys:
@@ -432,6 +441,112 @@ def _dof_per_method(problem: Problem, total_dof: int | None = None) -> dict:
     if len(dof) == 1 and total_dof is not None:
         return {m: int(total_dof) for m in dof}
     return dict(sorted(dof.items()))
+
+
+def redundancy_per_method(problem: Problem, values, details: bool = False):
+    """Each method's redundancy (Foerstner): its rows less the dimensions its measurements
+    take of the estimate, ``r_m = rows_m - latent_m - trace(Sigma Lambda_m)``.
+
+    Linearized at ``values``. A key that only one group of factors touches (a group: a
+    method's measurement factors, or every other factor - joint-reading, gauge and DH
+    priors - as one) is that group's own latent: it is eliminated from the group's factors
+    (GTSAM partial elimination; it takes ``dim`` of the group's rows), and the group's
+    Schur complement ``Lambda_m`` over the keys shared with other groups is weighed by their
+    joint marginal covariance ``Sigma`` (the inverse of the groups' summed Schur
+    complements, i.e. the full problem's marginal over those keys). Latents profiled inside a factor (JMM) are already
+    eliminated there (its Gauss-Newton matrix is the Schur complement) and take their
+    ``latent`` dims. Memory and time linear in the measurements: the shared keys are the
+    DH parameters, frames and per-sweep or per-sensor variables, never per pose or trial.
+
+    The redundancies of all groups sum to (all rows) - (every estimated dimension); the
+    fit's dof counts the gauge priors' loose rows (sigma 1e4 on a circle frame's
+    determined directions, the JMM preload's data-held part) as no rows, so it is that sum
+    less those rows, up to the little information they carry (``details``: the 'prior'
+    group's redundancy, the shared keys' dimension and the identity's parts)."""
+    lin = problem.graph.linearize(values)
+    group_of = {info.index: info.method for info in problem.factors}
+    profiled: dict = {}
+    rows: dict = {}
+    for info in problem.factors:
+        rows[info.method] = rows.get(info.method, 0) + int(problem.graph.at(info.index).dim())
+        if info.profiled:
+            profiled[info.method] = profiled.get(info.method, 0) + info.latent * len(info.ids)
+    members: dict = {}
+    touching: dict = {}
+    for i in range(lin.size()):
+        f = lin.at(i)
+        if f is None:
+            continue
+        g = group_of.get(i, "prior")
+        members.setdefault(g, []).append(i)
+        if g == "prior":
+            rows["prior"] = rows.get("prior", 0) + int(problem.graph.at(i).dim())
+        for k in f.keys():
+            touching.setdefault(k, set()).add(g)
+    own = {g: [k for k, gs in touching.items() if gs == {g}] for g in members}
+    shared = [k for k in problem.dims if len(touching.get(k, ())) > 1]
+    pos, start = {}, 0
+    for k in shared:
+        pos[k] = start
+        start += problem.dims[k]
+    schur, removed = {}, {}
+    for g, idx in members.items():
+        sub = gtsam.GaussianFactorGraph()
+        for i in idx:
+            sub.push_back(lin.at(i))
+        removed[g] = sum(problem.dims[k] for k in own[g])
+        if own[g]:
+            ordering = gtsam.Ordering()
+            for k in own[g]:
+                ordering.push_back(k)
+            _, sub = sub.eliminatePartialSequential(ordering)
+        keys = [k for k in shared if k in set(sub.keys())]
+        if keys:
+            ordering = gtsam.Ordering()
+            for k in keys:
+                ordering.push_back(k)
+            cols = np.concatenate([np.arange(pos[k], pos[k] + problem.dims[k]) for k in keys])
+            schur[g] = (cols, sub.hessian(ordering)[0])
+    # the shared keys' marginal covariance: the inverse of the groups' summed Schur
+    # complements (every latent eliminated), Jacobi-scaled; GTSAM's Marginals (or the dense
+    # fallback) when that is not positive definite
+    info_sum = np.zeros((start, start))
+    for cols, Lam in schur.values():
+        info_sum[np.ix_(cols, cols)] += Lam
+    Sigma = _inverse_information(info_sum, problem, values, shared)
+    out = {}
+    for g in members:
+        cols, Lam = schur.get(g, (np.zeros(0, dtype=int), np.zeros((0, 0))))
+        trace = float(np.sum(Sigma[np.ix_(cols, cols)] * Lam))
+        out[g] = rows.get(g, 0) - profiled.get(g, 0) - removed[g] - trace
+    prior = out.pop("prior", 0.0)
+    out = dict(sorted(out.items()))
+    if not details:
+        return out
+    return out, {"prior": prior, "prior_rows": rows.get("prior", 0), "shared_dim": start,
+                 "rows": sum(rows.values()), "dims": sum(problem.dims.values()),
+                 "profiled": sum(profiled.values()),
+                 # Sigma against GTSAM's marginal covariance of the shared keys
+                 "sigma_check": float(np.abs(Sigma - marginal_covariance(
+                     problem, values, shared)).max() / np.abs(Sigma).max()) if start else 0.0}
+
+
+def _inverse_information(info: np.ndarray, problem: Problem, values, keys: list) -> np.ndarray:
+    """The inverse of the information ``info`` of ``keys`` (their marginal covariance),
+    Jacobi-scaled Cholesky; GTSAM's Marginals (or the dense fallback) when it is not
+    positive definite."""
+    n = len(info)
+    if n == 0:
+        return np.zeros((0, 0))
+    d = np.sqrt(np.clip(np.diag(info), 0.0, None))
+    if np.all(d > 0) and np.all(np.isfinite(info)):
+        try:
+            L = np.linalg.cholesky(info / np.outer(d, d))
+            Linv = scipy.linalg.solve_triangular(L, np.eye(n), lower=True)
+            return (Linv.T @ Linv) / np.outer(d, d)
+        except np.linalg.LinAlgError:
+            pass
+    return marginal_covariance(problem, values, keys)
 
 
 def _rows_per_method(problem: Problem) -> dict:

@@ -48,7 +48,8 @@ def summary_text(result: Result, units: Units | None = None) -> str:
     units = units or result.nominal_arm.units
     fit = result.fit
     rows = fit.get("rows_per_method", {})
-    dof = fit.get("dof_per_method", rows)      # rows less a measurement's own latent dims
+    # each method's redundancy (its share of the fit's dof); older fits: rows less latents
+    dof = fit.get("redundancy_per_method") or fit.get("dof_per_method", rows)
     # a fused fit that rescaled a method's noise: 'before' whitened as 'after' is
     before = fit.get("chi2_measurements_before_scaled") or fit["chi2_measurements_before"]
     after = fit["chi2_measurements_after"]

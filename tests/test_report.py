@@ -408,13 +408,17 @@ def test_jmm_residuals_are_drawn_against_their_own_honest_spread(sarcos):
     data = collect(R, D)
     fit = data.fit
     sd = F._honest_rms(fit, "jmm")
-    assert sd == pytest.approx(np.sqrt(fit["dof_per_method"]["jmm"] /
+    assert sd == pytest.approx(np.sqrt(fit["redundancy_per_method"]["jmm"] /
                                        fit["rows_per_method"]["jmm"]))
-    assert sd < 0.9 and F._honest_rms(fit, "open-loop") == 1.0
+    # fused, every method's residuals are shrunk by its share of the shared parameters
+    # (its redundancy): the open loop's too, which has no latents of its own
+    assert sd < 0.9 and F._honest_rms(fit, "open-loop") == pytest.approx(np.sqrt(
+        fit["redundancy_per_method"]["open-loop"] / fit["rows_per_method"]["open-loop"]))
+    assert F._honest_rms(fit, "open-loop") < 1.0
     fig = F.fig_residual_histograms(data)
     labels = [t.get_text() for ax in fig.axes if ax.get_legend() for t in
               ax.get_legend().get_texts()]
-    assert f"N(0, {sd:.2f}²): dof / rows" in labels and "N(0, 1)" in labels
+    assert f"N(0, {sd:.2f}²): dof / rows" in labels
 
 
 def test_a_rejected_noise_scales_the_bars_and_the_model_held_are_counted(tmp_path, sarcos):

@@ -35,7 +35,11 @@ def understated(tmp_path_factory):
 def test_understated_method_is_scaled_and_the_fit_is_consistent_again(understated):
     res = calibrate(load(understated / "D"))
     scale = res.fit["noise_scale"]
-    assert set(scale) == {"cpa"} and 4.0 < scale["cpa"] < 6.0, scale
+    # the honest open loop may keep a factor within its sampling spread (1 / sqrt(2 r) ~
+    # 0.06 at its redundancy of ~160): flagged in the first round by CPA's pull, it ends at
+    # chi2 / r = 1 (x1.02 on this seed)
+    assert set(scale) <= {"cpa", "open-loop"} and 4.0 < scale["cpa"] < 6.0, scale
+    assert scale.get("open-loop", 1.0) < 1.05, scale
     assert 0.001 < res.fit["p_value"] < 0.999
     plain = calibrate(load(understated / "D"), reweight=False)
     assert "noise_scale" not in plain.fit and plain.fit["p_value"] < 1e-3
@@ -115,3 +119,48 @@ def test_iterations_and_time_count_every_reweighting_round(understated, capsys):
     text = summary_text(res)
     assert f"{rounds} reweighting rounds" in text and "the last solve: optimize" in text
     assert "first solve" in text
+
+
+def test_each_methods_redundancy_is_its_share_of_the_hat_matrix(monkeypatch):
+    """Fused open loop + CPA + JMM (sarcos5, ideal, small): each method's redundancy
+    (probcal.solve.redundancy_per_method: rows less its latents less trace(Sigma Lambda_m),
+    latents eliminated by GTSAM) equals, to 1e-7, its rows less the hat matrix's diagonal
+    over them from a dense QR of the whole whitened Jacobian (less the JMM latents profiled
+    inside its factor); fused, it is below dof_per_method (which does not share out the
+    parameters), and the reweighting divides by it."""
+    import gtsam
+    import numpy as np
+    import probcal.solve as S
+    seen = []
+    table = S.residual_table
+
+    def capture(problem, values):
+        seen.append((problem, values))
+        return table(problem, values)
+    monkeypatch.setattr(S, "residual_table", capture)
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop", "cpa", "jmm"], "ideal", 4, poses=40,
+                  cpa_points=10, jmm_repeats=4)
+    fit = calibrate(ds).fit
+    problem, values = seen[-1]
+    red = S.redundancy_per_method(problem, values)
+    assert red == pytest.approx(fit["redundancy_per_method"], abs=1e-9)
+    lin = problem.graph.linearize(values)
+    order = gtsam.Ordering()
+    for k in problem.dims:
+        order.push_back(k)
+    A, _ = lin.jacobian(order)
+    Q, _ = np.linalg.qr(A)
+    hat = np.sum(Q * Q, axis=1)
+    start, brute = 0, {}
+    for i in range(lin.size()):
+        n = lin.at(i).rows()
+        info = next((f for f in problem.factors if f.index == i), None)
+        if info is not None:
+            brute[info.method] = brute.get(info.method, 0.0) + n - float(hat[start:start + n].sum()) \
+                - (info.latent * len(info.ids) if info.profiled else 0)
+        start += n
+    assert red == pytest.approx(brute, abs=1e-7)
+    for m in red:
+        assert red[m] < fit["dof_per_method"][m]
+    # the methods' shares are most of the fit's dof (the priors take the rest)
+    assert 0.95 * fit["dof"] < sum(red.values()) <= fit["dof"] + 1e-6

@@ -117,10 +117,10 @@ def fig_residual_histograms(data):
 
 def _honest_rms(fit: dict, method: str) -> float:
     """The RMS whitened residual of honest noise after the fit: sqrt(dof / rows) of the
-    method (fit.yaml dof_per_method, rows_per_method; below 1 by the estimated dimensions,
-    :func:`probcal.solve._dof_per_method`), else 1."""
+    method (fit.yaml redundancy_per_method, or dof_per_method, over rows_per_method; below 1
+    by the estimated dimensions, :func:`probcal.solve.redundancy_per_method`), else 1."""
     rows = (fit.get("rows_per_method") or {}).get(method)
-    dof = (fit.get("dof_per_method") or {}).get(method)
+    dof = (fit.get("redundancy_per_method") or fit.get("dof_per_method") or {}).get(method)
     if not rows or dof is None or not 0 < dof < rows:
         return 1.0
     return float(np.sqrt(dof / rows))

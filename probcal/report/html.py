@@ -356,7 +356,7 @@ def _fit_section(data, figures) -> str:
         fit.get("chi2_measurements_before") or {}
     after = fit.get("chi2_measurements_after") or {}
     rows_pm = fit.get("rows_per_method") or {}
-    dof_pm = fit.get("dof_per_method") or rows_pm
+    dof_pm = fit.get("redundancy_per_method") or fit.get("dof_per_method") or rows_pm
     rows = []
     for m in data.methods or list(after):
         n = rows_pm.get(m)
@@ -369,11 +369,14 @@ def _fit_section(data, figures) -> str:
     out.append(_table(["method", "residual rows", "χ² before", "χ² after",
                        "√(χ²/dof) before", "√(χ²/dof) after"], rows,
                       ["name", "", "", "", "", ""]))
-    out.append("<p class=\"meta\">dof (fit.yaml <code>dof_per_method</code>): a single "
-               "method's is the fit's (its rows less every estimated dimension); fused, each "
-               "method's rows less the dimensions of its measurements' own latent variables "
-               "(JMM's trial wrenches), the shared parameters not shared out. So √(χ²/dof) "
-               "is 1 for honest noise; the histograms' RMS divides by the rows.</p>")
+    out.append("<p class=\"meta\">dof (fit.yaml <code>redundancy_per_method</code>): a "
+               "single method's is the fit's (its rows less every estimated dimension); "
+               "fused, each method's redundancy: its rows less the dimensions of its "
+               "measurements' own latent variables (JMM's trial wrenches) and less its share "
+               "of the estimated parameters (the trace of the posterior covariance times the "
+               "information its rows give them), so that the methods' shares add up to the "
+               "fit's. So √(χ²/dof) is 1 for honest noise; the histograms' RMS divides by "
+               "the rows.</p>")
     b = fit.get("position_rms_before") or {}
     a = fit.get("position_rms_after") or {}
     if "open-loop" in a:
