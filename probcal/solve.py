@@ -419,13 +419,18 @@ def position_rms(meas: Measurements, arm: Arm, trackers: dict, markers: dict,
     nothing (its circles are free), so only open-loop batches are scored here.
     ``deflection``: the joint deflection model to apply to the readings, if any."""
     from probcal.model.kinematics import forward
+    if not meas.pose_batches:
+        return {}
+    # one forward pass over every batch's readings (each marker's batch repeats the poses'
+    # readings: a call per batch was most of this function's time), then each batch's part
+    q = np.concatenate([batch.q for _, _, batch, _ in meas.pose_batches])
+    F = forward(arm, q if deflection is None else deflection.link_angles(arm, q))
     err2, count = 0.0, 0
     for tracker, marker, batch, _ in meas.pose_batches:
-        q = batch.q if deflection is None else deflection.link_angles(arm, batch.q)
-        T = trackers[tracker] @ forward(arm, q) @ markers[marker]
+        T = trackers[tracker] @ F[count:count + len(batch.q)] @ markers[marker]
         err2 += float(np.sum((T[:, :3, 3] - batch.xyz) ** 2))
         count += len(batch.xyz)
-    return {"open-loop": float(np.sqrt(err2 / count))} if count else {}
+    return {"open-loop": float(np.sqrt(err2 / count))}
 
 
 def _dof_per_method(problem: Problem, total_dof: int | None = None) -> dict:
