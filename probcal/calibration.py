@@ -35,10 +35,6 @@ from probcal.solve import Result, identify, solve
 
 #: share of a held parameter's column-scaled effect left at the estimate to free it there
 REIDENTIFY_TOL = 1e-5
-#: fused reweighting divides each method's chi-square by its redundancy (its rows less
-#: its latents and its share of the estimated parameters, probcal.solve.redundancy_per_method)
-#: rather than by its rows less its latents (dof_per_method)
-REWEIGHT_BY_REDUNDANCY = True
 
 
 def tilt_direction_mask(arm, parallel_tol: float = 2.0 * np.pi / 180) -> np.ndarray:
@@ -327,9 +323,10 @@ def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
     iterations = result.fit["iterations"]
     for done in range(rounds + 1):
         fit = result.fit
-        dof = fit.get("redundancy_per_method") if REWEIGHT_BY_REDUNDANCY else None
+        # each method's redundancy: its rows less its latents and its share of the
+        # estimated parameters (probcal.solve.redundancy_per_method)
         new = updated_scales(total, fit["chi2_measurements_after"],
-                             dof or fit.get("dof_per_method", fit["rows_per_method"]))
+                             fit["redundancy_per_method"])
         if scales_settled(total, new) or done == rounds:
             break
         total = new

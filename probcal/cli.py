@@ -69,8 +69,9 @@ def main(argv=None) -> int:
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     argv = list(sys.argv[1:] if argv is None else argv)
-    first = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(first)
+    # the command's module alone when it comes first; anything else (an option before it,
+    # '--', an unknown name, --help) gets every command's parser
+    parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else None)
     args = parser.parse_args(_join_negative_values(argv))
     restore = _terminate_as_interrupt()
     try:

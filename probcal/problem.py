@@ -210,8 +210,14 @@ def _initial_values(dataset: Dataset, meas: Measurements) -> InitialValues:
         # named by the batch's label: 'j3', or 'j3/tracker/m2' when j3 has several markers
         fit = fit_sweep(pts.xyz, pts.readings, arm.joints[j].type, joint=name,
                         file=_circles_file(dataset))
-        if poorly_determined(fit):
-            raise CalibrationError(_circles_file(dataset), poorly_determined(fit))
+        # the axis judged at the larger of the stated sigma and the points' scatter (none
+        # with 3 points): the same geometry, only its covariance differs
+        judged = fit if fit.sigma >= pts.sigma else fit_sweep(
+            pts.xyz, pts.readings, arm.joints[j].type, joint=name, point_sigma=pts.sigma,
+            file=_circles_file(dataset))
+        why = poorly_determined(judged)
+        if why:
+            raise CalibrationError(_circles_file(dataset), why)
         C = fit.circle2tracker
         circles[name] = (C, 0.0 if np.isnan(fit.radius) else fit.radius)
         cpa_lines.setdefault(tracker, []).append((j, fit.direction, fit.point, q_home))

@@ -10,7 +10,9 @@ sigma of its measurements scaled by ``sqrt(chi2 / r)`` and the problem is solved
 (``fit.yaml: redundancy_per_method``, :func:`probcal.solve.redundancy_per_method`): its rows
 less its own latents and its share of the estimated parameters; the functions below call it
 ``rows``. Methods whose noise is stated right
-are left alone, so consistent data are never reweighted.
+are left alone when every method's is (consistent data are not reweighted); a right one
+that an overweighted method's pull flags in the first round comes back to within its
+sampling spread of 1, not always to exactly 1 (tests/test_reweight.py: x1.02).
 
 Each round re-estimates every scaled method's factor from its residuals under the current
 scales (:func:`updated_scales`), so a factor can shrink as well as grow: a method whose

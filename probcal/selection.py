@@ -130,6 +130,8 @@ class Candidate:
     tolerance: tuple[float, float] | None = None
 
     def label(self, units: Units) -> str:
+        """'full', or 'prior 0.1 mm / 0.05 deg' in ``units`` (fit.yaml's: the arm's; the
+        terminal's: :attr:`Units.shown`)."""
         if self.tolerance is None:
             return self.rung
         length, angle = self.tolerance
@@ -289,18 +291,22 @@ class Selection:
         what = (f"{self.folds}-fold cross-validation over poses" if self.criterion ==
                 "cross-validation" else f"validation on {self.validation}")
         head = "CV RMSE" if self.criterion == "cross-validation" else "valid. RMSE"
-        width = max(len(str(m)) for m in self.table["model"])
+        # a prior's tolerance as the terminal shows lengths (mm for an arm in m)
+        shown = [Candidate(r["rung"], None if not np.isfinite(r["tolerance_length"]) else
+                           (r["tolerance_length"], r["tolerance_angle"])).label(units.shown)
+                 for _, r in self.table.iterrows()]
+        width = max(len(m) for m in shown)
         with_ = f", deflecting {', '.join(self.deflection)}" if self.deflection else ""
         lines = [f"model selection: {what} (variance factor {self.variance_factor:.3g}"
                  f"{with_})",
                  f"  {'model':<{width}}  {'DH est.':>7}  {'train RMSE':>10}  {head:>11}"]
         why = self._why_not_fitted(units)
-        for _, r in self.table.iterrows():
+        for (_, r), label in zip(self.table.iterrows(), shown):
             mark = "  <- chosen" if r["chosen"] else ""
             if str(r["model"]) in why:
-                lines.append(f"  {r['model']:<{width}}  not fitted: {why[str(r['model'])]}")
+                lines.append(f"  {label:<{width}}  not fitted: {why[str(r['model'])]}")
                 continue
-            lines.append(f"  {r['model']:<{width}}  {int(r['dh_estimated']):>7}  "
+            lines.append(f"  {label:<{width}}  {int(r['dh_estimated']):>7}  "
                          f"{_length(r['train_rmse'] / L, units.length, 7)}  "
                          f"{_length(r['score_rmse'] / L, units.length, 8)}{mark}")
         return "\n".join(lines)

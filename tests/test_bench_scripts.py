@@ -16,7 +16,7 @@ def run(*args):
 
 def test_bench_kinematics_tiny():
     r = run("--poses", "200", "--sizes", "100,200", "--repeats", "1")
-    assert r.returncode in (0, 1), r.stderr       # 1: time read as superlinear (noise)
+    assert r.returncode == 0, r.stderr            # memory is linear; time only reported
     out = r.stdout
     m = re.search(r"^ratio per-pose/batched: (\d+(?:\.\d+)?)x", out, re.M)
     assert m, out
@@ -26,10 +26,8 @@ def test_bench_kinematics_tiny():
     rows = re.findall(r"^ +(100|200) +\d+\.\d+ +\d+\.\d+ +\d+\.\d+ +\d+$", out, re.M)
     assert rows == ["100", "200"], out
     growth = r"\(N\^-?\d+\.\d+ overall, N\^-?\d+\.\d+ the last step\)"
-    assert re.search(rf"^time: +(?:NOT )?linear {growth}$", out, re.M), out
-    # memory (tracemalloc: deterministic) is linear, so the exit status is time's verdict
+    assert re.search(rf"^time: +(?:NOT )?linear {growth}", out, re.M), out
     assert re.search(rf"^memory: +linear {growth}$", out, re.M), out
-    assert r.returncode == (1 if re.search(r"^time: +NOT", out, re.M) else 0)
 
 
 def test_bench_kinematics_rejects_bad_sizes():

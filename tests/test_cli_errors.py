@@ -363,3 +363,21 @@ def test_design_says_when_arm_yaml_gives_no_joint_limits(tmp_path, capsys):
                  "--candidates", "300", "--out", str(tmp_path / "o.csv")]) == 0
     out = capsys.readouterr().out
     assert "no limits for j1, j3" in out
+
+
+def test_a_command_first_loads_its_parser_alone_anything_else_all(capsys):
+    """`probcal calibrate ...` builds calibrate's parser only (start-up); an option before
+    the command (`probcal -h calibrate`) still gets the top-level help listing every
+    command, and an unknown command the full list of choices."""
+    from probcal.cli import COMMANDS, build_parser, main
+    only = build_parser("calibrate")
+    sub = next(a for a in only._actions if a.dest == "command")
+    assert list(sub.choices) == ["calibrate"]
+    with pytest.raises(SystemExit):
+        main(["-h", "calibrate"])
+    out = capsys.readouterr().out
+    assert all(c in out for c in COMMANDS)
+    with pytest.raises(SystemExit):
+        main(["nosuch"])
+    err = capsys.readouterr().err
+    assert "invalid choice: 'nosuch'" in err and all(f"'{c}'" in err for c in COMMANDS)

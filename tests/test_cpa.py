@@ -243,7 +243,7 @@ def test_short_arc_fails_the_precision_check():
         fit_circle(pts, q, point_sigma=sigma, max_axis_sigma=np.radians(1.0), joint="j2",
                    file="circles.csv")
     msg = one_line(e)
-    assert "arc of 3" in msg and "max_axis_sigma 1 deg" in msg
+    assert "arc of 3" in msg and "more than 1 deg" in msg
     long_pts, long_q, *_ = sweep_points(rng, n=10, arc=np.radians(120.0), sigma=sigma)
     fit = fit_circle(long_pts, long_q, point_sigma=sigma, max_axis_sigma=np.radians(1.0))
     assert fit.axis_sigma < np.radians(1.0)
@@ -518,6 +518,10 @@ def test_the_graph_refuses_a_sweep_whose_axis_it_cannot_linearize(tmp_path, caps
     assert "\n" not in err and "too poorly for a linearized covariance" in err
     assert "circles.csv: sweep j" in err
     assert not (tmp_path / "r").exists()
+    # three points leave no scatter to judge by: the stated sigma judges them
+    three = simulate("sarcos5", ["cpa"], "ideal", 1, cpa_range=0.02, cpa_points=3)
+    with pytest.raises(CalibrationError, match=r"give the axis direction"):
+        calibrate(three)
     # the gate is the fit's own axis sigma: the 10 % sweeps are inside it
     ok = simulate("sarcos5", ["cpa"], "ideal", 0, cpa_range=0.1)
     arm = ok.arm

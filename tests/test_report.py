@@ -462,6 +462,6 @@ def test_page_numbers_read_right():
     assert H._num(-1e-9, ".3g") == "-1e-09" and H._num(-0.0) == "0"
     assert H._num(-0.0001, ".2f") == "0.00"
     assert H._correlation(-0.99996) == "-0.99996" and H._correlation(0.5) == "+0.500"
-    assert H._correlation(1.0) == "+1.000"
+    assert H._correlation(1.0) == "+1.000" and H._correlation(float("nan")) == ""
     assert H._p(0.0) == "p &lt; 1e-300" and H._p(0.204) == "p = 0.204"
     assert H._pairs(1) == "1 pair"

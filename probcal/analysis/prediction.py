@@ -48,11 +48,6 @@ CHI2_3 = {k: float(chdtri(3, 1.0 - GAUSS_SHARE[k])) for k in SIGMA_LEVELS}
 POSE_FIELDS = ("x", "y", "z", "roll", "pitch", "yaw")
 
 
-def _predict(arm, base2tracker, marker2last, q) -> np.ndarray:
-    T = base2tracker @ kin.forward(arm, q) @ marker2last
-    return T[:, :3, 3]
-
-
 def link_angles(result, q) -> tuple[np.ndarray, np.ndarray | None]:
     """The joint angles of readings ``q`` under the result's deflection model (the
     readings without one) and its regressor D (N, n, k) or None."""
@@ -64,7 +59,7 @@ def link_angles(result, q) -> tuple[np.ndarray, np.ndarray | None]:
     return model.link_angles(result.arm, q, D), D
 
 
-def parameter_jacobian(result, q, tracker: str, marker: str, *, step: float = 1e-6):
+def parameter_jacobian(result, q, tracker: str, marker: str):
     """Predicted positions (N, 3) and their Jacobian (N, 3, P) w.r.t. the estimated
     parameters of ``result.covariance`` (in its order, SI) at readings ``q``. Parameters of
     other trackers and markers get zero columns; a deflection parameter moves the joint
@@ -74,7 +69,7 @@ def parameter_jacobian(result, q, tracker: str, marker: str, *, step: float = 1e
     (:func:`probcal.model.kinematics.param_twists`), deflection columns from the joint
     twists times the regressor, frame columns in closed form (x, y, z a unit column;
     roll, pitch, yaw through dR of R = Rz(y) Ry(p) Rx(r); a marker's orientation does not
-    move its origin). ``step`` is kept for callers and unused."""
+    move its origin)."""
     q, D = link_angles(result, q)
     deflection_names = [] if D is None else result.deflection.names(result.arm)
     if tracker not in result.trackers:

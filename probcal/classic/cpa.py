@@ -236,8 +236,9 @@ def _sigma(point_sigma, residuals, n_params):
     return float(np.sqrt(np.sum(residuals ** 2) / dof))
 
 
-#: a sweep whose axis direction is known worse than this (rad) is refused by the graph: its
-#: circle factor's linearization no longer holds, so the covariance would be made up
+#: a sweep whose axis direction is known worse than this (rad), at the larger of the stated
+#: point sigma and the points' scatter, is refused by the graph: its circle factor's
+#: linearization no longer holds, so the covariance would be made up
 #: (sarcos5, ideal profile, 12 seeds: sweeps of 10 % of the range, largest axis sigma
 #: 1.8-5.0 deg, NEES/dof 0.7-1.6; of 6 %, 4.5-7.4 deg, NEES/dof 0.9-19, the three above
 #: 7 deg at 1.1, 3.7 and 19; a marker 0.2 mm from the axis, 9.6 deg)
@@ -246,37 +247,34 @@ MAX_AXIS_SIGMA = np.radians(6.0)
 
 def poorly_determined(fit: SweepFit, limit: float = MAX_AXIS_SIGMA) -> str | None:
     """Why the sweep's axis is too uncertain for a linearized covariance (its direction's
-    sigma, from the points' own scatter, above ``limit``), or None."""
+    sigma, at the fit's point sigma, above ``limit``, or not finite), or None. The fit needs
+    a point sigma (given, or from the points' scatter)."""
     s = fit.axis_sigma
-    if not np.isfinite(s) or s <= limit:
+    if s <= limit:
         return None
     if fit.joint_type == "revolute":
         what = (f"an arc of {np.degrees(fit.span):.3g} deg at {1e3 * fit.radius:.3g} mm from "
                 f"the axis")
     else:
         what = f"a travel of {1e3 * fit.span:.3g} mm"
-    return (f"sweep {fit.joint}: its {fit.n_points} points ({what}, scatter "
-            f"{1e3 * fit.sigma:.2g} mm) give the axis direction to {np.degrees(s):.2g} deg "
-            f"only, more than {np.degrees(limit):.3g} deg: too poorly for a linearized "
-            f"covariance (sweep a longer arc, put the marker farther from the axis, or leave "
-            f"the sweep's rows out)")
+    known = f"to {np.degrees(s):.2g} deg only" if np.isfinite(s) else "not at all"
+    return (f"sweep {fit.joint}: its {fit.n_points} points ({what}, point sigma "
+            f"{1e3 * fit.sigma:.2g} mm) give the axis direction {known}, more than "
+            f"{np.degrees(limit):.3g} deg: too poorly for a linearized covariance (sweep a "
+            f"longer arc, put the marker farther from the axis, add points, or leave the "
+            f"sweep's rows out)")
 
 
 def _check_precision(fit: SweepFit, max_axis_sigma, file):
     if max_axis_sigma is None:
         return fit
-    what = f"arc of {np.degrees(fit.span):.3g} deg" if fit.joint_type == "revolute" \
-        else f"travel of {fit.span:.3g} m"
     if not np.isfinite(fit.sigma):
         raise CalibrationError(file, f"sweep {fit.joint}: {fit.n_points} points leave no "
                                f"residual to estimate the noise; give a point sigma to check "
                                f"max_axis_sigma")
-    s = fit.axis_sigma
-    if not s <= max_axis_sigma:
-        raise CalibrationError(
-            file, f"sweep {fit.joint}: the {what} with point sigma {fit.sigma:.3g} m gives an "
-                  f"axis direction sigma of {np.degrees(s):.3g} deg, more than max_axis_sigma "
-                  f"{np.degrees(max_axis_sigma):.3g} deg (sweep a longer arc or more points)")
+    why = poorly_determined(fit, max_axis_sigma)
+    if why:
+        raise CalibrationError(file, why)
     return fit
 
 

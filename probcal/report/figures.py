@@ -221,7 +221,8 @@ OFF_SCALE = 30.0
 def std_factor(fit: dict) -> float:
     """What the report multiplies the standard deviations by: the fit's s0 =
     sqrt(chi2 / dof) when its chi-square rejects the stated noise as too small (p < 0.001,
-    no robust kernel), as evaluate, predict and compare scale; else 1."""
+    no robust kernel); else 1, so a consistent fit's page shows parameters.csv's own
+    (evaluate, predict and compare scale by s0 always)."""
     chi2, dof, p = fit.get("chi2"), fit.get("dof"), fit.get("p_value")
     if fit.get("robust") or not dof or dof <= 0 or chi2 is None or p is None:
         return 1.0

@@ -463,8 +463,8 @@ def _parameters_section(data, figures) -> str:
            "covariance (parameters.csv). A parameter the data cannot determine is held at "
            "its nominal value and has no standard deviation (see Identifiability)."
            + (f" The fit's chi-square rejects the stated noise (s0 = √(χ²/dof) = {k:.3g}), so "
-              "std × s0 is the uncertainty the residuals support, as evaluate, predict and "
-              "compare scale it; the figure's bars use it." if k != 1.0 else "")
+              "std × s0 is the uncertainty the residuals support; the figure's bars use it "
+              "(evaluate, predict and compare scale by s0 always)." if k != 1.0 else "")
            + "</p>", body,
            _figure(figure_by_name(figures, "parameter_changes"))
            or "<p>No DH parameter was estimated (the model holds them all), so there is "
@@ -685,6 +685,8 @@ def _p(v) -> str:
 def _correlation(r: float) -> str:
     """A correlation to 3 decimals, or to the digits that keep it off +-1 when it rounds
     there (-0.99996, not -1.000)."""
+    if not np.isfinite(r):
+        return ""
     for digits in range(3, 9):
         text = f"{r:+.{digits}f}"
         if abs(float(text)) < 1.0 or abs(r) == 1.0:
