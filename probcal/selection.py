@@ -584,10 +584,16 @@ def predictive_line(info: dict) -> str:
 def model_line(result: Result, units: Units) -> str:
     """One line naming the model of a result (and its validation error, if scored)."""
     info = result.fit.get("model") or {"label": "full"}
-    line = f"  model: {info['label']}"
+    label = info["label"]
+    if info.get("tolerance"):                   # the prior's length as the terminal shows it
+        t = info["tolerance"]
+        label = Candidate(info["name"], (t["length"] * units.length_scale,
+                                         t["angle"] * units.angle_scale)).label(units.shown)
+    line = f"  model: {label}"
     tol = result.fit.get("dh_prior")
     if tol is not None:
-        line += (f", with a prior of {tol['length']:.6g} {tol['length_unit']} / "
+        length, unit = shown_length(tol["length"], tol["length_unit"])
+        line += (f", with a prior of {length:.6g} {unit} / "
                  f"{tol['angle']:.6g} {tol['angle_unit']} on every DH parameter")
     sel = result.fit.get("model_selection")
     if sel:

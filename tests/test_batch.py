@@ -528,6 +528,13 @@ def test_an_absolute_prior_is_recorded_in_fit_yaml_and_the_summary(tmp_path):
     fit = yaml.safe_load((tmp_path / "R" / "ds0" / "fit.yaml").read_text())
     assert fit["dh_prior"] == {"length": pytest.approx(5e-4), "angle": pytest.approx(0.2),
                                "length_unit": "m", "angle_unit": "deg"}
+    # the terminal's model line gives an arm in m its prior in mm (the files keep m)
+    from types import SimpleNamespace
+
+    from probcal.selection import model_line
+    from probcal.units import Units
+    line = model_line(SimpleNamespace(fit=fit), Units("m", "deg"))
+    assert "with a prior of 0.5 mm / 0.2 deg" in line
     assert "model" not in fit or fit["model"]["name"] == "full"
 
 
