@@ -77,4 +77,5 @@ SI = Units("m", "rad")
 def shown_length(value: float, unit: str) -> tuple[float, str]:
     """A length in the file unit ``unit`` as a terminal table prints it (:attr:`Units.shown`):
     the value and its unit name."""
-    return (value * 1e3, "mm") if unit == "m" else (value, unit)
+    shown = Units(unit).shown
+    return value * LENGTH_TO_SI[unit] / shown.length_scale, shown.length

@@ -1,4 +1,4 @@
-"""Random arms shared by the closed-form tests (CPA, JMM, lines to DH)."""
+"""Arms and helpers shared by the tests (random arms for the closed forms: CPA, JMM, lines to DH)."""
 import numpy as np
 
 from probcal.model.arm import Arm, Joint
@@ -29,3 +29,10 @@ def prism5() -> Arm:
         Joint("j4", a=0.0, d=0.050, alpha=deg(90.0), **P),
         Joint("j5", a=0.080, d=0.060, alpha=deg(-45.0)),
         Joint("j6", a=0.010, d=0.100, alpha=0.0)))
+
+
+def marker_positions(arm, base2tracker, marker2last, q):
+    """The marker's positions in the tracker's frame at readings q (N, n): the forward
+    kinematics the predictions are differentiated against."""
+    from probcal.model.kinematics import forward
+    return (base2tracker @ forward(arm, q) @ marker2last)[:, :3, 3]

@@ -13,15 +13,9 @@ from probcal.dataset import load, write
 from probcal.design import write_configurations
 from probcal.results import write_result
 from probcal.simulate import simulate
+from random_arms import marker_positions
 
 SEEDS = range(6)
-
-def _marker_positions(arm, base2tracker, marker2last, q):
-    """The marker's positions in the tracker's frame at readings q (N, n): the forward
-    kinematics the predictions are differentiated against."""
-    from probcal.model.kinematics import forward
-    return (base2tracker @ forward(arm, q) @ marker2last)[:, :3, 3]
-
 
 
 def _truth_positions(dataset_dir, marker, q):
@@ -104,8 +98,8 @@ def test_the_joint_noise_part_is_the_numerical_joint_jacobian(fitted):
         for j in range(arm.n):
             dq = np.zeros(arm.n)
             dq[j] = h
-            J[:, j] = (_marker_positions(arm, Tt, Tm, q[k:k + 1] + dq)
-                       - _marker_positions(arm, Tt, Tm, q[k:k + 1] - dq))[0] / (2 * h)
+            J[:, j] = (marker_positions(arm, Tt, Tm, q[k:k + 1] + dq)
+                       - marker_positions(arm, Tt, Tm, q[k:k + 1] - dq))[0] / (2 * h)
         np.testing.assert_allclose(got[k], sigma ** 2 * J @ J.T, rtol=1e-5, atol=1e-16)
     assert (with_noise["sigma"] > without["sigma"]).all()
     np.testing.assert_allclose(with_noise["sigma_calibration"], without["sigma"], rtol=1e-12)

@@ -19,15 +19,9 @@ from probcal.model.arm import Arm, Joint
 from probcal.model.kinematics import forward, point_jacobian
 from probcal.simulate import simulate
 from probcal.summary import summary_text
+from random_arms import marker_positions
 
 DEG = np.pi / 180
-
-def _marker_positions(arm, base2tracker, marker2last, q):
-    """The marker's positions in the tracker's frame at readings q (N, n): the forward
-    kinematics the predictions are differentiated against."""
-    from probcal.model.kinematics import forward
-    return (base2tracker @ forward(arm, q) @ marker2last)[:, :3, 3]
-
 
 
 def puma(poses, sigma, seed):
@@ -212,8 +206,8 @@ def test_noise_covariance_propagates_joint_noise():
     sq = np.linspace(1e-3, 3e-3, 6)
     C = pr.noise_covariance(r, q, tracker, marker, 2e-4, sq)
     h = 1e-6
-    Jq = np.stack([(_marker_positions(r.arm, r.trackers[tracker], r.markers[marker], q + h * e)
-                    - _marker_positions(r.arm, r.trackers[tracker], r.markers[marker], q - h * e))
+    Jq = np.stack([(marker_positions(r.arm, r.trackers[tracker], r.markers[marker], q + h * e)
+                    - marker_positions(r.arm, r.trackers[tracker], r.markers[marker], q - h * e))
                    / (2 * h) for e in np.eye(6)], axis=2)
     ref = np.einsum("nik,k,njk->nij", Jq, sq ** 2, Jq) + (2e-4) ** 2 * np.eye(3)
     assert np.allclose(C, ref, rtol=1e-5, atol=1e-14)
