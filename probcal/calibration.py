@@ -130,7 +130,7 @@ def calibrate(dataset: Dataset, methods=None, *, robust: str | None = None,
         if "deflection_at_estimate" in result.fit["seconds"]:
             phases["deflection_at_estimate"] = result.fit["seconds"]["deflection_at_estimate"]
     if reweight and len(meas.methods) > 1:
-        result = _reweighted(meas, init, result, hold, kwargs)
+        result = _reweighted(meas, init, result, kwargs)
     if result is not first:                     # later solves: the first one's time too
         result.fit["seconds"].update(phases)
     result.fit.update(before)                   # "before": at the start, whatever followed
@@ -313,10 +313,11 @@ def _chi2_at_start(meas, init, result: Result, kwargs) -> dict:
     return {m: float(v) for m, v in chi2_per_method(problem, problem.values).items()}
 
 
-def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
+def _reweighted(meas, init: InitialValues, result: Result, kwargs,
                 rounds: int = 8) -> Result:
     """Fused solve again with each inconsistent method's noise scaled (probcal.reweight),
-    the factors re-estimated each round until they settle."""
+    the factors re-estimated each round until they settle; every round estimates the
+    parameters ``result`` does (the caller's held ones stay held)."""
     total: dict = {}
     done = 0
     t0 = time.perf_counter()
@@ -330,8 +331,11 @@ def _reweighted(meas, init: InitialValues, result: Result, hold, kwargs,
         if scales_settled(total, new) or done == rounds:
             break
         total = new
-        result = solve(scale_noise(meas, total), init, hold=hold, start_values=result.values,
-                       **kwargs)
+        # the same parameters as the solve it starts from: only the noise changes, and an
+        # identifiability judged again under other weights could free others (whose start
+        # values would not fit: puma560, 1993 profile, deflecting j2 raised a ValueError)
+        result = solve(scale_noise(meas, total), init, hold=~result.identifiability.free,
+                       start_values=result.values, **kwargs)
         iterations += result.fit["iterations"]
     if total:
         result.fit["noise_scale"] = {m: float(k) for m, k in sorted(total.items())}

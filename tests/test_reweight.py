@@ -164,3 +164,15 @@ def test_each_methods_redundancy_is_its_share_of_the_hat_matrix(monkeypatch):
         assert red[m] < fit["dof_per_method"][m]
     # the methods' shares are most of the fit's dof (the priors take the rest)
     assert 0.95 * fit["dof"] < sum(red.values()) <= fit["dof"] + 1e-6
+
+
+def test_reweighting_rounds_keep_the_parameters_of_the_solve_they_start_from():
+    """puma560, all three methods with the 1993 sensors, j2 deflecting: the scaled rounds
+    estimate the first solve's parameters (identifiability judged again under the new
+    weights freed another, whose start value did not fit: a ValueError traceback)."""
+    ds = simulate(builtin_arm("puma560"), ["open-loop", "cpa", "jmm"], "sarcos1993", 1,
+                  poses=60)
+    res = calibrate(ds, deflection=["j2"])
+    assert res.fit["noise_scale"] and res.fit["reweight_rounds"] >= 1
+    first = calibrate(ds, deflection=["j2"], reweight=False)
+    assert (res.identifiability.free == first.identifiability.free).all()
