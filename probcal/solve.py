@@ -448,7 +448,7 @@ def _dof_per_method(problem: Problem, total_dof: int | None = None) -> dict:
     return dict(sorted(dof.items()))
 
 
-def redundancy_per_method(problem: Problem, values, details: bool = False):
+def redundancy_per_method(problem: Problem, values) -> dict:
     """Each method's redundancy (Foerstner): its rows less the dimensions its measurements
     take of the estimate, ``r_m = rows_m - latent_m - trace(Sigma Lambda_m)``.
 
@@ -466,14 +466,12 @@ def redundancy_per_method(problem: Problem, values, details: bool = False):
     The redundancies of all groups sum to (all rows) - (every estimated dimension); the
     fit's dof counts the gauge priors' loose rows (sigma 1e4 on a circle frame's
     determined directions, the JMM preload's data-held part) as no rows, so it is that sum
-    less those rows, up to the little information they carry (``details``: the 'prior'
-    group's redundancy, the shared keys' dimension and the identity's parts)."""
+    less those rows, up to the little information they carry."""
     lin = problem.graph.linearize(values)
     group_of = {info.index: info.method for info in problem.factors}
+    rows = _rows_per_method(problem)            # the 'prior' group's rows added below
     profiled: dict = {}
-    rows: dict = {}
     for info in problem.factors:
-        rows[info.method] = rows.get(info.method, 0) + int(problem.graph.at(info.index).dim())
         if info.profiled:
             profiled[info.method] = profiled.get(info.method, 0) + info.latent * len(info.ids)
     members: dict = {}
@@ -524,16 +522,8 @@ def redundancy_per_method(problem: Problem, values, details: bool = False):
         cols, Lam = schur.get(g, (np.zeros(0, dtype=int), np.zeros((0, 0))))
         trace = float(np.sum(Sigma[np.ix_(cols, cols)] * Lam))
         out[g] = rows.get(g, 0) - profiled.get(g, 0) - removed[g] - trace
-    prior = out.pop("prior", 0.0)
-    out = dict(sorted(out.items()))
-    if not details:
-        return out
-    return out, {"prior": prior, "prior_rows": rows.get("prior", 0), "shared_dim": start,
-                 "rows": sum(rows.values()), "dims": sum(problem.dims.values()),
-                 "profiled": sum(profiled.values()),
-                 # Sigma against GTSAM's marginal covariance of the shared keys
-                 "sigma_check": float(np.abs(Sigma - marginal_covariance(
-                     problem, values, shared)).max() / np.abs(Sigma).max()) if start else 0.0}
+    out.pop("prior", None)                      # the priors' share is not a method's
+    return dict(sorted(out.items()))
 
 
 def _inverse_information(info: np.ndarray, problem: Problem, values, keys: list) -> np.ndarray:
