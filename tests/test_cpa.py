@@ -530,3 +530,24 @@ def test_the_graph_refuses_a_sweep_whose_axis_it_cannot_linearize(tmp_path, caps
                         g[name].to_numpy(float) * arm.units.angle_scale)
         assert fit.axis_sigma < MAX_AXIS_SIGMA and poorly_determined(fit) is None
     assert calibrate(ok).fit["dof"] > 0
+
+
+def test_closed_forms_build_puma560_parallel_j2_j3_as_parallel():
+    """puma560 with the 1993 sensors: the CPA's servo deflection and the JMM's noise tilt
+    the fitted j2 and j3 axes 0.1-1.2 deg apart (0.08 deg in truth). Converted as skew
+    lines their common normal lay metres away (j2.d -14 m to +163 m over four seeds, listed
+    determined); both closed forms now build the nominally parallel link as parallel: j2.d
+    is the nominal's, j2.d and j3.d are listed undetermined, and a2 and the sum of the
+    d's are near the truth."""
+    from probcal.arms import builtin_arm
+    from probcal.classic.jmm import jmm_calibrate
+    from probcal.simulate import simulate
+    ds = simulate(builtin_arm("puma560"), ["cpa", "jmm"], "sarcos1993", 0)
+    t = ds.truth_arm.joints
+    for r in (cpa_calibrate(ds), jmm_calibrate(ds)):
+        j = r.arm.joints
+        assert j[1].d == ds.arm.joints[1].d
+        assert {"j2.d", "j3.d"} <= set(r.conversion.undetermined)
+        assert "j2.a" not in r.conversion.undetermined
+        assert abs(j[1].d + j[2].d - (t[1].d + t[2].d)) < 0.03
+        assert abs(j[1].a - t[1].a) < 0.005

@@ -5,7 +5,8 @@ import pytest
 from probcal.model import kinematics as kin
 from probcal.model.arm import Arm, Joint
 from probcal.model.lines import (DEFAULT_PARALLEL_TOL, Line, arm_to_lines, axis_errors,
-                                 common_normal, lines_to_arm, undetermined_by_lines)
+                                 common_normal, lines_to_arm, nominally_parallel,
+                                 undetermined_by_lines)
 from probcal.spatial import invert_transform, pose_to_transform
 from random_arms import prism5
 
@@ -411,6 +412,55 @@ def test_parallel_dh_d_taken_from_template_only_the_sum_is_fixed():
     assert max_axis_error(arm, res, W, rng.uniform(-2, 2, 6)) < 1e-12
     bare = lines_to_arm(lines, q, types_of(arm))
     assert bare.arm.joints[1].d == 0.0           # the normal through the previous origin
+
+
+def tilted(line: Line, rng, angle: float) -> Line:
+    """``line`` turned by ``angle`` (rad) about a random axis through its point."""
+    axis = rng.normal(size=3)
+    axis -= (axis @ line.direction) * line.direction
+    R = pose_to_transform(np.zeros(3), angle * axis / np.linalg.norm(axis))[:3, :3]
+    return Line(R @ line.direction, line.point)
+
+
+def test_nominally_parallel_link_is_built_parallel_from_tilted_axes():
+    """PUMA 560's j2 and j3 are parallel by design. Axes measured 1 deg off (the 1993
+    CPA's servo deflection) have their common normal metres away; ``parallel`` builds
+    them as parallel: j2.d is the template's, j2.d and j3.d are listed (only their sum is
+    fixed), and the rest stay near the truth (a 0.08 deg tilt, template = nominal)."""
+    nominal = puma()
+    assert nominally_parallel(nominal) == ["j2"]
+    assert nominally_parallel(ur5_dh()) == ["j2", "j3"]
+    truth = nominal.with_params(nominal.params + np.eye(24)[7] * np.radians(0.08))  # j2.alpha
+    rng = np.random.default_rng(21)
+    q = rng.uniform(-1, 1, 6)
+    W = random_pose(rng)
+    exact = arm_to_lines(truth, q, W)
+    # exact axes, the truth as template: the template's normal is the true one, so the
+    # arm comes back exactly, with j2.d and j3.d listed
+    res = lines_to_arm(exact, q, template=truth, parallel=["j2"])
+    assert param_diff(res.arm, truth).max() < 1e-9
+    assert max_axis_error(truth, res, W, rng.uniform(-2, 2, 6)) < 1e-9
+    assert {"j2.d", "j3.d"} <= set(res.undetermined)
+    assert not {"j2.a", "j2.alpha", "j2.theta_offset", "j3.a"} & set(res.undetermined)
+    for trial in range(5):
+        lines = list(exact)
+        lines[2] = tilted(lines[2], rng, np.radians(1.0))
+        skew = lines_to_arm(lines, q, template=nominal)
+        assert abs(skew.arm.joints[1].d) > 1.0            # the far-off common normal
+        assert "j2.d" not in skew.undetermined
+        res = lines_to_arm(lines, q, template=nominal, parallel=["j2"])
+        j, t = res.arm.joints, truth.joints
+        assert j[1].d == nominal.joints[1].d
+        assert j[1].d + j[2].d == pytest.approx(t[1].d + t[2].d, abs=0.02)
+        assert abs(j[1].a - t[1].a) < 1e-3 and abs(j[2].a - t[2].a) < 0.01
+        assert {"j2.d", "j3.d"} <= set(res.undetermined)
+        assert not {"j2.a", "j2.alpha", "j3.a", "j3.alpha"} & set(res.undetermined)
+        # only the tilt about x_2 is kept: axis 3 is missed by about its angle
+        assert np.radians(0.2) < res.axis_errors[2, 0] < np.radians(1.1)
+    with pytest.raises(ValueError, match="parallel: unknown joint 'j9'"):
+        lines_to_arm(exact, q, template=nominal, parallel=["j9"])
+    with pytest.raises(ValueError, match="joint j6 is the last"):
+        lines_to_arm(exact, q, template=nominal, parallel=["j6"])
 
 
 def test_coincident_axes():

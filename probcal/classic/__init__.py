@@ -5,10 +5,13 @@ DH parameters via :func:`probcal.model.lines.lines_to_arm`; the factor-graph sol
 them as initial values.
 
 Limits of the closed forms (the graph, ``probcal.calibration.calibrate``, has none of them):
-- axes that are nearly parallel (puma560's j2 and j3, 0.1 deg apart after manufacturing)
-  are converted as skew lines, so their DH ``d`` follow the far-off common normal and are
-  noise-dominated (an audit: +-0.22 m from JMM, +-1.6 mm from CPA) although the result
-  lists them as determined; the graph holds one and marks the other combined;
+- a DH link whose nominal axes are parallel (puma560's j2 and j3; ``nominally_parallel``)
+  is converted as parallel while the fitted axes are within 2 deg of it (``lines_to_arm``'s
+  ``parallel`` and ``hayati_angle``): its d is the nominal's and, with the next d, listed
+  undetermined (only their sum is fixed). The skew common normal of axes 1 deg apart (the
+  1993 CPA's servo deflection) lies tens of metres away. The tilt is kept only about the
+  common x, so the next axis is reproduced to about its angle times its distance from
+  that normal;
 - the 5-DOF JMM pseudoinverse is plain least squares in raw units, not weighted by the
   sensors' noise (docs/methods.md).
 """

@@ -526,7 +526,8 @@ def cpa_calibrate(dataset, template_arm: Arm | None = None, *,
     (:func:`combine_axes`). ``point_sigma`` (m) defaults to the dataset's circles
     ``position_sigma``. ``template_arm`` (default: the dataset's nominal arm) supplies
     joint types and the conventions lines cannot determine; ``lines_kw`` go to
-    :func:`probcal.model.lines.lines_to_arm`.
+    :func:`probcal.model.lines.lines_to_arm` (``parallel`` defaults to the template's
+    :func:`~probcal.model.lines.nominally_parallel` links).
     """
     file = _file(dataset, "circles.csv")
     df = getattr(dataset, "circles", None)
@@ -574,9 +575,11 @@ def cpa_calibrate(dataset, template_arm: Arm | None = None, *,
         axes.append((d, p))
         covs.append(c)
 
-    from probcal.model.lines import Line, lines_to_arm
+    from probcal.model.lines import DEFAULT_HAYATI_ANGLE, Line, lines_to_arm, nominally_parallel
     lines = [Line(d, p) for d, p in axes]
     try:
+        lines_kw.setdefault("parallel", nominally_parallel(arm, lines_kw.get(
+            "hayati_angle", DEFAULT_HAYATI_ANGLE)))
         conv = lines_to_arm(lines, q_home, [j.type for j in arm.joints], arm.joint_names,
                             template=arm, **lines_kw)
     except ValueError as e:

@@ -308,7 +308,9 @@ def jmm_calibrate(dataset, template_arm: Arm | None = None, *, method: str = "ls
     labels, ``bias_trial`` the label of the no-torque trial (default the first row).
     ``noise_floor`` checks the wrenches against the dataset's wrench sigmas.
     ``template_arm`` (default the dataset's nominal) gives joint types and the conventions
-    lines cannot fix; ``lines_kw`` go to :func:`probcal.model.lines.lines_to_arm`.
+    lines cannot fix; ``lines_kw`` go to :func:`probcal.model.lines.lines_to_arm`
+    (``parallel`` defaults to the template's :func:`~probcal.model.lines.nominally_parallel`
+    links).
     """
     file = _file(dataset, "wrenches.csv")
     df = getattr(dataset, "wrenches", None)
@@ -350,11 +352,13 @@ def jmm_calibrate(dataset, template_arm: Arm | None = None, *, method: str = "ls
             wsig = np.array([fs] * 3 + [ms] * 3, dtype=float)
     fit = jacobian_from_wrenches(T, W, method=method, pairs=pair_idx, bias_trial=bias_idx,
                                  max_cond=max_cond, wrench_sigma=wsig, file=file)
-    from probcal.model.lines import lines_to_arm
+    from probcal.model.lines import DEFAULT_HAYATI_ANGLE, lines_to_arm, nominally_parallel
     types = [j.type for j in arm.joints]
     axes = jacobian_to_axes(fit.J, types)
     lines = axes.lines()
     try:
+        lines_kw.setdefault("parallel", nominally_parallel(arm, lines_kw.get(
+            "hayati_angle", DEFAULT_HAYATI_ANGLE)))
         conv = lines_to_arm(lines, q, types, names, template=arm, **lines_kw)
     except ValueError as e:
         raise CalibrationError(file, f"the measured axes give no arm: {e}") from None

@@ -23,6 +23,15 @@ How :func:`lines_to_arm` builds frame j (z_j on axis j+1) from frame j-1 and axi
   points from axis j to axis j+1. Axes within ``parallel_tol`` of parallel but not exactly
   parallel are treated as parallel: the next axis is then reproduced only to about
   ``parallel_tol`` times its distance (see ``axis_errors``); use a Hayati link instead.
+  Measured axes of a link designed parallel (PUMA 560's j2, :func:`nominally_parallel`)
+  are better built as parallel while they are within ``hayati_angle`` of it (the joints
+  named in ``parallel``): the common normal of two axes phi apart sits about (their
+  distance) / phi away, and its height moves by (distance) x (direction error) / phi^2
+  (tens of metres from the 1993 CPA, whose servo deflection tilts axes by about 1 deg).
+  d_j then comes from the template; the tilt is kept about x_j only, so axis j+1 is
+  reproduced to about phi times its distance from the template's normal; and what moves
+  with d_j by less than half as much (the tilt couples it, by about phi) counts as
+  fixed by the lines.
 - coincident axes (parallel, distance < ``coincident_tol``): a_j = 0, alpha_j = 0 or pi;
   x_j is free (theta_j and d_j from the template, 0 without one).
 - Hayati link (nearly parallel axes): no d, so o_j is where axis j+1 pierces the plane
@@ -333,7 +342,11 @@ class _Builder:
         self.g = guide          # (n, 5): theta_offset, d, a, alpha, beta per link
         self.guided = guided
         self.hint = hint
-        self.ptol = parallel_tol
+        self.ptol = parallel_tol  # (n,): sin(angle) below which link i's axes count as parallel
+        # links whose axes are built as parallel only by a template-widened tolerance
+        self.snapped = {i for i in range(self.n - 1) if parallel_tol[i] > parallel_tol[-1]
+                        and np.linalg.norm(_cross(self.dirs[i], self.dirs[i + 1]))
+                        <= parallel_tol[i]}
         self.ctol = coincident_tol
         self.twist = {}         # link index -> turn of the frame it builds about its z
 
@@ -413,7 +426,7 @@ class _Builder:
             else:
                 alpha, beta = branches[0]
         else:
-            if sn > self.ptol:
+            if sn > self.ptol[i]:
                 nvec = cr / sn
                 if next_prismatic:
                     x = self.decide(nvec, x_ref, 1.0, state, force) * nvec
@@ -494,7 +507,7 @@ class _Builder:
             alpha = float(np.arctan2(_cross(u, z1) @ x1, u @ z1))
             th_ref, d, a, _, _ = self.ref(i)
             cr = _cross(self.dirs[i - 1], u) if i >= 1 else np.zeros(3)
-            if np.linalg.norm(cr) > self.ptol:
+            if np.linalg.norm(cr) > self.ptol[i - 1 if i >= 1 else 0]:
                 th = _angle_about(cr / np.linalg.norm(cr), x1, u)
                 if self.guided and abs(_wrap(th + np.pi - th_ref)) < abs(_wrap(th - th_ref)):
                     th = float(_wrap(th + np.pi))
@@ -511,7 +524,7 @@ class _Builder:
         if m >= 1:
             cr = _cross(self.dirs[m - 1], z)
             sn = np.linalg.norm(cr)
-            if sn > self.ptol:
+            if sn > self.ptol[m - 1]:
                 sig = sigma0 if self.guided else 1.0
                 return _frame(sig * cr / sn, z, o), False, self.guided
         x = so3_exp(z * phi) @ _unit_normal_to(z)
@@ -564,12 +577,42 @@ def _hayati_kinds(hayati, lines, types, template, n, angle):
     return list(kinds)
 
 
+def nominally_parallel(template: Arm, hayati_angle: float = DEFAULT_HAYATI_ANGLE,
+                       coincident_tol: float = DEFAULT_COINCIDENT_TOL) -> list[str]:
+    """Joints of ``template`` (but the last) whose DH link joins axes within
+    ``hayati_angle`` of parallel and apart (|a| > ``coincident_tol``): PUMA 560's j2.
+    Measured axes of such a link are best built as parallel (``lines_to_arm``'s
+    ``parallel``)."""
+    wide = math.sin(hayati_angle)
+    return [j.name for j in template.joints[:-1]
+            if not j.is_hayati and abs(math.sin(j.alpha)) < wide and abs(j.a) > coincident_tol]
+
+
+def _parallel_tolerances(n, names, kinds, parallel, parallel_tol, hayati_angle) -> np.ndarray:
+    """Per link i (axes i+1, i+2): sin(``hayati_angle``) for the DH joints named in
+    ``parallel``, else ``parallel_tol`` (a Hayati link fits nearly parallel axes as
+    they are)."""
+    ptol = np.full(n, parallel_tol)
+    for name in parallel:
+        if name not in names:
+            raise ValueError(f"parallel: unknown joint {name!r} (the joints are "
+                             f"{', '.join(names)})")
+        i = names.index(name)
+        if i == n - 1:
+            raise ValueError(f"parallel: joint {name} is the last; its link joins no "
+                             f"two axes")
+        if not kinds[i]:
+            ptol[i] = max(parallel_tol, math.sin(hayati_angle))
+    return ptol
+
+
 def lines_to_arm(lines: Sequence[Line], q, joint_types: Sequence[str] | None = None,
                  joint_names: Sequence[str] | None = None, *, base2world=None,
                  last2world=None, template: Arm | None = None, hayati=None,
                  parallel_tol: float = DEFAULT_PARALLEL_TOL,
                  coincident_tol: float = DEFAULT_COINCIDENT_TOL,
                  hayati_angle: float = DEFAULT_HAYATI_ANGLE,
+                 parallel: Sequence[str] = (),
                  name: str | None = None) -> LinesToArmResult:
     """A DH/Hayati arm whose joint axes at readings q are ``lines`` (given in frame W).
 
@@ -582,7 +625,9 @@ def lines_to_arm(lines: Sequence[Line], q, joint_types: Sequence[str] | None = N
     lines cannot fix and whose sign conventions are kept. ``hayati``: None (the template's
     link kinds; DH without one), 'auto' or True (Hayati for revolute links whose axes are
     within ``hayati_angle`` of parallel), False (all DH) or a list of n bools.
-    ``parallel_tol`` (rad) and ``coincident_tol`` (m): see the module docstring.
+    ``parallel``: names of DH joints whose axes are built as parallel while they are
+    within ``hayati_angle`` (rad) of it (for measured axes of :func:`nominally_parallel`
+    links). ``parallel_tol`` (rad) and ``coincident_tol`` (m): see the module docstring.
     Names, limits, units and the name default to the template's.
     """
     lines = list(lines)
@@ -628,8 +673,10 @@ def lines_to_arm(lines: Sequence[Line], q, joint_types: Sequence[str] | None = N
         hint = np.asarray(last2world, dtype=float)
         if hint.shape != (4, 4) or not np.all(np.isfinite(hint)):
             raise ValueError("last2world must be a finite 4x4 transform")
+    ptol = _parallel_tolerances(n, names, kinds, [str(p) for p in parallel],
+                                float(parallel_tol), float(hayati_angle))
     b = _Builder(lines, q, types, kinds, names, guide, template is not None, hint,
-                 float(parallel_tol), float(coincident_tol))
+                 ptol, float(coincident_tol))
     F0 = None if base2world is None else _snap_base(base2world, lines[0],
                                                     types[0] == "revolute")
     frames, links, _, root, gauge = _build_best(b, F0, template, guide)
@@ -895,8 +942,8 @@ def _dependents(b: _Builder, root: _Root, gauge, frames, links, taken) -> set:
     its frame)."""
     P0 = _params(b, links, None)
     out, singular = set(), set()
-    for other in _perturbed_builds(b, root, gauge, taken):
-        moved = _moved(P0, _params(b, other[1], None))
+    for other, tol in _perturbed_builds(b, root, gauge, taken):
+        moved = _moved(P0, _params(b, other[1], None), tol)
         out |= moved
         singular |= _radial(frames, links, other, moved)
     for j in sorted(singular):
@@ -921,20 +968,25 @@ def _first_build(builders, root: _Root):
 
 
 def _perturbed_builds(b: _Builder, root: _Root, gauge, taken):
-    """(frames, links) with each template value in ``taken`` (but the last link's, which
-    move nothing else) a step larger, or smaller if frame 0 cannot be placed so; then
-    with frame 0 turned or slid by a step in its unabsorbed ``gauge``."""
+    """((frames, links), tol) with each template value in ``taken`` (but the last link's,
+    which move nothing else) a step larger, or smaller if frame 0 cannot be placed so;
+    then with frame 0 turned or slid by a step in its unabsorbed ``gauge``. ``tol``: the
+    change that counts as moving with it, ``SENSITIVITY_TOL``, or half the step for the
+    d of a link whose nearly parallel axes were built as parallel (``b.snapped``): their
+    tilt phi couples the others to that d only weakly, by about phi."""
     for i, f in sorted(taken):
         if i < b.n - 1:
             other = _first_build([b.nudged(i, f, h) for h in (SENSITIVITY_STEP,
                                                               -SENSITIVITY_STEP)], root)
             if other is not None:
-                yield other
+                weak = f == "d" and i in b.snapped
+                yield other, 0.5 * SENSITIVITY_STEP if weak else SENSITIVITY_TOL
     phi, s = root.start
     for label, start in (("turn", (phi + SENSITIVITY_STEP, s)),
                          ("slide", (phi, s + SENSITIVITY_STEP))):
         if label in gauge:          # as is: no absorber to solve
-            yield _build(b, replace(root, start=start, absorbers=(None, None)))[:2]
+            yield (_build(b, replace(root, start=start, absorbers=(None, None)))[:2],
+                   SENSITIVITY_TOL)
 
 
 def _radial(frames, links, other, moved) -> set:
@@ -950,11 +1002,12 @@ def _radial(frames, links, other, moved) -> set:
     return out
 
 
-def _moved(P0, P1) -> set:
-    """The (link, field)s that differ between two (n, 5) tables of :func:`_params`."""
+def _moved(P0, P1, tol: float = SENSITIVITY_TOL) -> set:
+    """The (link, field)s that differ (by more than ``tol``) between two (n, 5) tables of
+    :func:`_params`."""
     D = np.nan_to_num(P1 - P0)
     D[:, [0, 3, 4]] = _wrap(D[:, [0, 3, 4]])
-    return {(int(i), _FIELDS[c]) for i, c in zip(*np.nonzero(np.abs(D) > SENSITIVITY_TOL))}
+    return {(int(i), _FIELDS[c]) for i, c in zip(*np.nonzero(np.abs(D) > tol))}
 
 
 def undetermined_by_lines(arm: Arm, *, base_known: bool = False,
