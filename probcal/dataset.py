@@ -884,7 +884,10 @@ def _check_pose_rows(pose: pd.Series, q: np.ndarray, arm: Arm, file) -> None:
 #: nominal markers can reach are in another length unit than arm.yaml (mm data, m arm);
 #: poses.csv markers that spread less than this share of it are too (m data, mm arm)
 SPREAD_FACTOR = 10.0
-SPREAD_SHARE = 0.01
+#: m data with a mm arm (or mm data with a m arm: the only length mix-up, 1000-fold)
+#: spread the poses 1000 times less than the arm can, at most 0.05 % of 2 x its reach; a
+#: local session (a 12 mm patch of a 2.3 m arm: 0.26 %) stays above 0.1 %
+SPREAD_SHARE = 0.001
 
 
 def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file, *,

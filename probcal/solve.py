@@ -56,18 +56,21 @@ class Result:
 
 
 def identify(meas: Measurements, init: InitialValues, *, tol: float = 1e-7, robust=None,
-             robust_k=None, dh_prior_sigma=None, hold=None) -> Identifiability:
+             robust_k=None, dh_prior_sigma=None, hold=None, file=None) -> Identifiability:
     """Which DH parameters these measurements determine, judged at the initial values
     (the graph with every parameter free, linearized; see probcal.identifiability).
 
     ``hold``: optional (4n,) bool mask of DH parameters held at their initial values by
-    request (a smaller model); they are not analysed and never estimated.
+    request (a smaller model); they are not analysed and never estimated. Sensor frames
+    (and other nuisance variables) the data cannot determine are a CalibrationError
+    naming ``file``: LM could not move from the start.
     """
     arm = init.arm
     # the JMM trials' true wrenches are pinned by their priors and do not change which DH
     # parameters are determined: judge with them folded into the noise (a smaller system)
-    full = build(replace(meas, latent_wrenches=False), init, np.ones(arm.n_params, dtype=bool),
-                 robust=robust, robust_k=robust_k, dh_prior_sigma=dh_prior_sigma)
+    full = build(replace(_still_joints_still(meas), latent_wrenches=False), init,
+                 np.ones(arm.n_params, dtype=bool), robust=robust, robust_k=robust_k,
+                 dh_prior_sigma=dh_prior_sigma)
     A_nui, A_dh = linear_blocks(full)
     dh_columns = np.concatenate([full.layout.free_columns(j) for j, k in enumerate(full.dh_keys)
                                  if k is not None] or [np.zeros(0, dtype=int)])
@@ -83,8 +86,52 @@ def identify(meas: Measurements, init: InitialValues, *, tol: float = 1e-7, robu
             terms = {start + i: n for i, n in enumerate(names)}
         start += full.dims[key]
     ident = find_identifiable(A_nui, A_dh, tol=tol, model_columns=list(terms))
+    if ident.nuisance_rank < ident.nuisance_dim:
+        raise CalibrationError(file, f"the data do not determine the sensor frames: a "
+                                     f"direction of them changes no measurement (mostly "
+                                     f"{', '.join(_null_direction(full, A_nui))}); the poses "
+                                     f"need more varied motion (did a joint never move?)")
     ident.model_aliases = {terms[c]: hs for c, hs in (ident.model_aliases or {}).items()}
     return ident.expand(dh_columns, arm.n_params)
+
+
+#: a joint whose open-loop readings all lie within this many reading sigmas of each other
+#: did not move: its reading noise is no excitation
+STILL_SIGMAS = 10.0
+
+
+def _still_joints_still(meas: Measurements) -> Measurements:
+    """``meas`` with the open-loop readings of every joint that did not move (all its
+    readings within :data:`STILL_SIGMAS` sigmas) set to their mean. Judged on the noisy
+    readings, such a joint's axis seemed excited by noise alone: its link parameters and
+    the sensor frames came out "determined" with standard deviations of metres and tens of
+    degrees (j1 never moving: j1.a 0.58 m, tracker yaw 64 deg)."""
+    batches = [b for _, _, b, _ in meas.pose_batches]
+    if not batches:
+        return meas
+    Q = np.concatenate([b.q for b in batches])
+    sigma = np.max([b.joint_sigma for b in batches], axis=0)
+    still = np.ptp(Q, axis=0) <= STILL_SIGMAS * sigma
+    if not still.any():
+        return meas
+    mean = Q.mean(axis=0)
+
+    def steady(b):
+        q = b.q.copy()
+        q[:, still] = mean[still]
+        return replace(b, q=q)
+    return replace(meas, pose_batches=[(t, m, steady(b), ids)
+                                       for t, m, b, ids in meas.pose_batches])
+
+
+def _null_direction(problem: Problem, A_nuisance: np.ndarray) -> list[str]:
+    """The three nuisance columns (by name) that weigh most in the direction of the
+    column-scaled ``A_nuisance`` that it maps nearest to zero."""
+    scale = np.linalg.norm(A_nuisance, axis=0)
+    scale[scale == 0] = 1.0
+    v = np.linalg.svd(A_nuisance / scale, full_matrices=False)[2][-1]
+    names = np.array(_column_names(problem, [k for k, _, _ in problem.nuisance_keys]))
+    return list(names[np.argsort(-np.abs(v))[:3]])
 
 
 def marginal_covariance(problem: Problem, values, keys: list, file=None) -> np.ndarray:
@@ -192,7 +239,7 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     t0 = time.perf_counter()
     arm = init.arm
     ident = identify(meas, init, tol=tol, robust=robust, robust_k=robust_k,
-                     dh_prior_sigma=dh_prior_sigma, hold=hold)
+                     dh_prior_sigma=dh_prior_sigma, hold=hold, file=file)
     t_ident = time.perf_counter()
     problem = build(meas, init, ident.free, robust=robust, robust_k=robust_k,
                     dh_prior_sigma=dh_prior_sigma)

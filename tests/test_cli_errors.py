@@ -381,3 +381,30 @@ def test_a_command_first_loads_its_parser_alone_anything_else_all(capsys):
         main(["nosuch"])
     err = capsys.readouterr().err
     assert "invalid choice: 'nosuch'" in err and all(f"'{c}'" in err for c in COMMANDS)
+
+
+def test_sensor_frames_the_poses_cannot_determine_are_named_in_one_line(tmp_path, capsys):
+    """j1 never moves and the others turn the last link only about parallel axes (Hayati
+    j2 beside j3, then a slide): shifting the tracker along that direction and the marker
+    back changes no pose. LM could not leave its start ('could not improve on the initial
+    values; check the nominal model, units', which misled); now one line names the frames."""
+    import numpy as np
+    from probcal.dataset import write
+    from probcal.model.arm import Arm, Joint
+    from probcal.simulate import simulate
+    arm = Arm("slide4", (Joint("j1", a=0.05, d=0.3, alpha=np.pi / 2, limits=(-2.5, 2.5)),
+                         Joint("j2", a=0.4, alpha=0.0, beta=0.0, limits=(-2.0, 2.0)),
+                         Joint("j3", a=0.3, d=0.02, alpha=np.pi / 2, limits=(-2.0, 2.0)),
+                         Joint("sl", type="prismatic", d=0.1, limits=(0.0, 0.25))))
+    rng = np.random.default_rng(3)
+    q = np.column_stack([np.zeros(40), rng.uniform(-1.5, 1.5, (40, 2)),
+                         rng.uniform(0.0, 0.25, 40)])
+    write(simulate(arm, ["open-loop"], "ideal", 3, configurations=q), tmp_path / "D")
+    assert run(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R")]) == 2
+    one_line_error(capsys, "do not determine the sensor frames", "marker.m1",
+                   "did a joint never move?")
+    assert not (tmp_path / "R").exists()
+    q[:, 0] = rng.uniform(-1.5, 1.5, 40)            # j1 moving: the frames are determined
+    write(simulate(arm, ["open-loop"], "ideal", 3, configurations=q), tmp_path / "D2")
+    assert run(["calibrate", str(tmp_path / "D2"), "--out", str(tmp_path / "R2"),
+                "--quiet"]) == 0

@@ -732,3 +732,27 @@ def test_rows_of_one_pose_may_carry_their_own_reading_noise(tmp_path):
 def test_arm_yaml_may_carry_other_top_level_keys(tmp_path):
     root = make_folder(tmp_path / "ds", arm_yaml=ARM + "description: a test arm\n")
     assert load(root).arm.units == Units("mm", "deg")
+
+
+def test_a_local_session_is_not_taken_for_a_length_unit_mix_up(tmp_path):
+    """Poses of a small patch (joints within +-0.01 rad: the marker within about 10 mm of
+    its centre, 0.35 % of twice sarcos5's reach) are a valid session; it was refused as
+    'positions in another length unit' (below 1 %). The same positions in metres with the
+    arm in mm (1000 times smaller) are still refused."""
+    from dataclasses import replace
+    from probcal.arms import builtin_arm
+    from probcal.simulate import simulate
+    from probcal.units import Units
+    arm = builtin_arm("sarcos5")
+    rng = np.random.default_rng(5)
+    q = np.radians([10.0, 20.0, -15.0, 30.0, 5.0]) + rng.uniform(-0.01, 0.01, (30, 5))
+    ds = simulate(arm, ["open-loop"], "ideal", 5, configurations=q)
+    write(ds, tmp_path / "local")
+    P = load(tmp_path / "local").poses[["x", "y", "z"]].to_numpy()
+    assert 0.002 < np.linalg.norm(P - P.mean(axis=0), axis=1).max() < 0.02
+    write(replace(ds, arm=arm.with_units(Units("mm", "deg"))), tmp_path / "mm")
+    poses = pd.read_csv(tmp_path / "mm" / "poses.csv")
+    poses[["x", "y", "z"]] /= 1000.0                       # metres in a mm dataset
+    poses.to_csv(tmp_path / "mm" / "poses.csv", index=False)
+    with pytest.raises(DatasetError, match="another length unit than arm.yaml's \\(mm\\)"):
+        load(tmp_path / "mm")
