@@ -34,6 +34,8 @@ MOVING_TYPES = ("revolute", "continuous", "prismatic")
 KNOWN_TYPES = MOVING_TYPES + ("fixed", "planar", "floating")
 #: m: a joint origin farther than this from its parent link is not a robot's (a wrong unit)
 MAX_OFFSET = 1000.0
+#: m: a chain joint's origin farther than this from its parent link gets a note (mm?)
+FAR_OFFSET = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,6 +80,19 @@ class URDFModel:
         if root is None:
             raise ProbcalError(self.file, _loop_message(self.joints))
         return root
+
+    def root_of(self, link: str) -> str:
+        """The root link above ``link`` (``link`` itself if it is a root; :attr:`root`
+        for an unknown link, which :meth:`chain` then names). With several root links
+        (an orphan link, two robots in one file) this is the one whose tree holds it."""
+        if link not in self.links:
+            return self.root
+        parent = {j.child: j.parent for j in self.joints}
+        seen = set()
+        while link in parent and link not in seen:
+            seen.add(link)
+            link = parent[link]
+        return link
 
     def chain(self, base: str, tip: str) -> tuple[URDFJoint, ...]:
         """The joints from link ``base`` down to link ``tip``, base to tip (fixed included).
@@ -145,7 +160,7 @@ _DECLARED_ENCODING = re.compile(rb"""^\s*<\?xml[^>]*\bencoding\s*=\s*["']([A-Za-
 
 def read_urdf_text(path) -> tuple[str, str]:
     """A URDF file's text and encoding: the one its XML declaration names, else UTF-8
-    (a byte-order mark allowed). Raises ProbcalError naming the file if it cannot be read
+    (a byte-order mark allowed: then 'utf-8-sig', which writes it back). Raises ProbcalError naming the file if it cannot be read
     or decoded."""
     path = Path(path)
     try:
@@ -154,9 +169,9 @@ def read_urdf_text(path) -> tuple[str, str]:
         raise ProbcalError(path, f"cannot read the URDF ({e.strerror or e})") from None
     m = _DECLARED_ENCODING.match(data[:400])
     encoding = m.group(1).decode("ascii") if m else "utf-8"
+    utf8 = encoding.lower().replace("_", "-") == "utf-8"
     try:
-        text = data.decode("utf-8-sig" if encoding.lower().replace("_", "-") == "utf-8"
-                           else encoding)
+        text = data.decode("utf-8-sig" if utf8 else encoding)
     except LookupError:
         raise ProbcalError(path, f"the XML declaration names an unknown encoding "
                                  f"{encoding!r}") from None
@@ -164,6 +179,8 @@ def read_urdf_text(path) -> tuple[str, str]:
         raise ProbcalError(path, f"not {encoding} text: byte {e.start} cannot be decoded "
                                  f"({e.reason}); declare the file's encoding in its "
                                  f"<?xml ...?> line") from None
+    if utf8 and data.startswith(b"\xef\xbb\xbf"):
+        encoding = "utf-8-sig"                      # written back with its byte-order mark
     return text, encoding
 
 
@@ -176,9 +193,10 @@ def read_urdf(path) -> URDFModel:
 def parse_urdf(text: str, file: str = "<urdf>") -> URDFModel:
     """Parse URDF XML text. ``file`` names the source in error messages."""
     try:
-        root = ET.fromstring(text)
+        root = ET.fromstring(text.lstrip())     # blanks before <?xml ...?> are common
     except ET.ParseError as e:
-        raise ProbcalError(file, f"not valid XML ({e})") from None
+        raise ProbcalError(file, f"not valid XML ({e}){_xacro_hint(text)}") from None
+    _check_expanded(root, file)
     if root.tag != "robot":
         raise ProbcalError(file, f"the root element is <{root.tag}>, expected <robot>")
     links = []
@@ -210,6 +228,33 @@ def parse_urdf(text: str, file: str = "<urdf>") -> URDFModel:
         raise ProbcalError(file, _loop_message(joints))
     return URDFModel(name=root.get("name") or "robot", links=tuple(links),
                      joints=tuple(joints), file=file)
+
+
+#: xacro elements a plain URDF may keep (they define nothing the robot needs)
+XACRO_HARMLESS = ("property", "arg")
+
+
+def _xacro_hint(text: str) -> str:
+    return "; is it xacro? run xacro first" if "xacro" in text else ""
+
+
+def _check_expanded(root, file) -> None:
+    """A ProbcalError for xacro left in the file: a ``${...}`` expression in an
+    attribute, or a xacro element that would add links and joints (``include``, a macro
+    call): probcal reads plain URDF."""
+    for el in root.iter():
+        tag = el.tag if isinstance(el.tag, str) else ""
+        if tag.startswith("{") and "xacro" in tag.split("}")[0]:
+            local = tag.split("}", 1)[1]
+            if local not in XACRO_HARMLESS:
+                raise ProbcalError(file, f"unexpanded xacro element <xacro:{local}>: run "
+                                         f"xacro first (probcal reads plain URDF)")
+        for key, value in el.attrib.items():
+            if "${" in value or "$(" in value:
+                local = tag.split("}", 1)[-1]
+                raise ProbcalError(file, f"unexpanded xacro expression in <{local} "
+                                         f"{key}={value!r}>: run xacro first (probcal reads "
+                                         f"plain URDF)")
 
 
 def _find_loop(joints) -> list[URDFJoint] | None:
@@ -406,6 +451,13 @@ def urdf_chain(urdf, base: str, tip: str, *, units: Units = SI, name: str | None
     if not moving:
         raise ProbcalError(model.file, f"the chain {base!r} -> {tip!r} has no moving joint")
     notes = []
+    far = {j.name: float(np.linalg.norm(j.origin[:3, 3])) for j in joints}
+    far = {name: r for name, r in far.items() if r > FAR_OFFSET}
+    if far:
+        worst = max(far, key=far.get)
+        notes.append(f"{len(far)} joint origin(s) of the chain lie beyond {FAR_OFFSET:g} m "
+                     f"from their parent link ({worst!r}: {far[worst]:.4g} m); URDF lengths "
+                     f"are metres: is the file in mm?")
     for j in moving:
         if j.mimic:
             notes.append(f"joint {j.name!r} mimics {j.mimic!r} in the URDF; probcal treats "

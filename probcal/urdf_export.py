@@ -27,11 +27,11 @@ hang from.
 """
 from __future__ import annotations
 
-import io
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+from xml.sax.saxutils import unescape
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -152,74 +152,71 @@ def _fmt(values) -> str:
     return " ".join(repr(float(v) + 0.0) for v in values)
 
 
-_COMMENT = re.compile(r"<!--.*?-->", re.S)
+_COMMENT = re.compile(r"<!--.*?-->|<!\[CDATA\[.*?\]\]>", re.S)
+_JOINT_TAG = re.compile(r"<joint\b([^>]*)>")
+_ORIGIN_TAG = re.compile(r"<origin\b[^>]*>")
 #: an origin whose calibrated transform is within this of the file's (m, and rotation
-#: matrix entries) keeps its text: a nominal arm comes back byte for byte
+#: matrix entries) keeps its text
 UNCHANGED = 1e-12
 
 
-def _root_span(text: str) -> tuple[int, int]:
-    """Where the ``<robot>`` element starts and ends in ``text`` (outside comments)."""
-    blanked = _COMMENT.sub(lambda m: " " * len(m.group()), text)   # same offsets
-    start = re.search(r"<robot[\s>/]", blanked)
-    end = blanked.rfind("</robot>")
-    if start is None:
-        return 0, len(text)
-    if end < 0:                                   # <robot/>: an empty element
-        end = blanked.index(">", start.start()) + 1
-    else:
-        end += len("</robot>")
-    return start.start(), end
+def _attribute(tag_attributes: str, name: str) -> str | None:
+    m = re.search(rf"(?:^|\s){name}\s*=\s*(\"([^\"]*)\"|'([^']*)')", tag_attributes)
+    if m is None:
+        return None
+    return unescape(m.group(2) if m.group(2) is not None else m.group(3),
+                    {"&quot;": '"', "&apos;": "'"})
+
+
+def _joint_span(blanked: str, name: str) -> tuple[int, int]:
+    """Where the ``<joint name=name type=...>`` element (not a ``<transmission>``'s
+    ``<joint name=...>``, which has no type) starts and ends in ``blanked``."""
+    for m in _JOINT_TAG.finditer(blanked):
+        attrs = m.group(1)
+        if _attribute(attrs, "name") == name and _attribute(attrs, "type") is not None:
+            end = m.end() if attrs.rstrip().endswith("/") else blanked.find("</joint>", m.end())
+            return m.start(), (end if end >= 0 else len(blanked))
+    raise ValueError(name)
 
 
 def calibrated_urdf_text(urdf_text: str, origins: dict, file: str = "<urdf>") -> str:
     """The URDF XML ``urdf_text`` with the ``<origin>`` of the joints in ``origins`` (name
-    -> 4x4, SI) replaced; comments, namespace prefixes and everything else kept, and the
-    text before and after ``<robot>`` (declaration, header comments) as it was."""
+    -> 4x4, SI) rewritten where they changed. Only those tags' text changes: every other
+    byte of the file (layout, comments, declaration, namespaces) stays as it was, so a
+    nominal arm comes back byte for byte and a diff shows the calibration alone."""
     try:
-        for _, (prefix, uri) in ET.iterparse(io.StringIO(urdf_text), events=("start-ns",)):
-            ET.register_namespace(prefix, uri)        # keep xmlns:xacro, not ns0
-        parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
-        root = ET.fromstring(urdf_text, parser=parser)
+        root = ET.fromstring(urdf_text.lstrip())
     except ET.ParseError as e:
         raise ProbcalError(file, f"not valid XML ({e})") from None
-    except ValueError as e:                           # a prefix ET reserves (ns0, ...)
-        raise ProbcalError(file, f"cannot keep its namespace prefixes ({e})") from None
-    found = set()
-    for el in root.findall("joint"):
-        name = el.get("name")
-        if name not in origins:
-            continue
-        found.add(name)
-        origin = el.find("origin")
-        T = np.asarray(origins[name], dtype=float)
-        if np.abs(T - parse_joint(el, file).origin).max() < UNCHANGED:
-            continue                                  # as written: the text stays too
-        if origin is None:
-            origin = ET.SubElement(el, "origin")
-        origin.set("xyz", _fmt(T[:3, 3]))
-        origin.set("rpy", _fmt(matrix_to_rpy(T[:3, :3])))
-    missing = sorted(set(origins) - found)
+    joints = {el.get("name"): el for el in root.findall("joint")}
+    missing = sorted(set(origins) - set(joints))
     if missing:
         raise ProbcalError(file, f"no joint {', '.join(missing)} in the URDF")
-    start, end = _root_span(urdf_text)
-    body = _empty_tag_style(ET.tostring(root, encoding="unicode"), urdf_text[start:end])
-    return urdf_text[:start] + body + (urdf_text[end:] or "\n")
-
-
-def _empty_tag_style(body: str, original: str) -> str:
-    """ElementTree writes empty elements as ``<x />``; write ``<x/>`` where the original
-    mostly did (outside comments), so unchanged lines stay unchanged."""
-    blank = lambda t: _COMMENT.sub(lambda m: " " * len(m.group()), t)   # noqa: E731
-    b = blank(original)
-    spaced = b.count(" />")
-    if spaced >= b.count("/>") - spaced:
-        return body
-    out, last = [], 0
-    for m in re.finditer(" />", blank(body)):
-        out.append(body[last:m.start()])
-        last = m.start() + 1
-    return "".join(out) + body[last:]
+    blanked = _COMMENT.sub(lambda m: " " * len(m.group()), urdf_text)     # same offsets
+    edits = []
+    for name, T in origins.items():
+        T = np.asarray(T, dtype=float)
+        if np.abs(T - parse_joint(joints[name], file).origin).max() < UNCHANGED:
+            continue                                  # as written: the text stays too
+        tag = f'<origin xyz="{_fmt(T[:3, 3])}" rpy="{_fmt(matrix_to_rpy(T[:3, :3]))}"/>'
+        start, end = _joint_span(blanked, name)
+        m = _ORIGIN_TAG.search(blanked, start, end)
+        if m is not None:
+            stop = m.end()
+            if not m.group().endswith("/>"):          # <origin ...></origin>
+                close = blanked.find("</origin>", stop, end)
+                stop = close + len("</origin>") if close >= 0 else stop
+            edits.append((m.start(), stop, tag))
+        else:                                         # no <origin>: before the first child
+            first = blanked.find("<", blanked.index(">", start) + 1, end)
+            line = urdf_text.rfind("\n", start, first) + 1
+            indent = urdf_text[line:first] if urdf_text[line:first].isspace() else ""
+            newline = "\r\n" if urdf_text[line - 2:line] == "\r\n" else "\n"
+            edits.append((first, first, tag + (newline + indent if line > start else "")))
+    out = urdf_text
+    for a, b, text in sorted(edits, reverse=True):
+        out = out[:a] + text + out[b:]
+    return out
 
 
 def write_calibrated_urdf(urdf_path, chain: URDFChain, arm: Arm, out) -> CalibratedChain:

@@ -481,3 +481,45 @@ def test_from_urdf_frames_defaults(tmp_path, capsys):
     frames = read_yaml(tmp_path / "new" / "f.yaml")
     assert code == 0 and list(frames["trackers"]) == ["poses"]
     assert list(frames["markers"]) == ["poses"] and list(frames["markers"]["poses"]) == ["xyz"]
+
+
+def test_real_world_urdf_quirks(tmp_path, capsys):
+    """From an audit of real URDFs: blanks before <?xml (Baxter's xacro output) are read;
+    with two root links (an orphan link listed first) the default --base is the root
+    above --tip, not the first root; xacro left in the file is a one-line 'run xacro
+    first'; a URDF in mm gets one note."""
+    joints = [("revolute", (0, 0, 0.3), (0, 0, 0), (0, 0, 1), ""),
+              ("revolute", (0.4, 0, 0), (0, 0, 0), (0, 1, 0), "")]
+    text = make_urdf(joints)
+    blank = tmp_path / "blank.urdf"
+    blank.write_text("  \n  " + text)
+    assert cli(capsys, "model", "from-urdf", blank, "--tip", "l2", "--out",
+               tmp_path / "a.yaml")[0] == 0
+    two = tmp_path / "two_roots.urdf"
+    two.write_text(text.replace('<link name="l0"/>', '<link name="orphan"/><link name="l0"/>'))
+    assert read_urdf(two).root == "orphan" and read_urdf(two).root_of("l2") == "l0"
+    assert cli(capsys, "model", "from-urdf", two, "--tip", "l2", "--out",
+               tmp_path / "b.yaml")[0] == 0
+    xacro = text.replace('<robot name="synth">',
+                         '<robot name="synth" xmlns:xacro="http://www.ros.org/wiki/xacro">')
+    for name, bad, phrase in (
+            ("expr", xacro.replace('xyz="0.4 0.0 0.0"', 'xyz="${a} 0 0"'),
+             "unexpanded xacro expression in <origin xyz='${a} 0 0'>: run xacro first"),
+            ("include", xacro.replace("</robot>", '<xacro:include filename="arm.xacro"/>'
+                                                  "</robot>"),
+             "unexpanded xacro element <xacro:include>: run xacro first")):
+        path = tmp_path / f"{name}.urdf"
+        path.write_text(bad)
+        code, err = cli(capsys, "model", "from-urdf", path, "--tip", "l2", "--out",
+                        tmp_path / f"{name}.yaml")
+        assert code == 2 and "\n" not in err and phrase in err and str(path) in err, err
+    harmless = tmp_path / "property.urdf"                 # defines nothing the robot needs
+    harmless.write_text(xacro.replace("</robot>", '<xacro:property name="k" value="1"/></robot>'))
+    assert len(read_urdf(harmless).joints) == 2
+    mm = tmp_path / "mm.urdf"
+    mm.write_text(make_urdf([(t, tuple(1000 * v for v in x), r, a, m)
+                             for t, x, r, a, m in joints]))
+    code = main(["model", "from-urdf", str(mm), "--tip", "l2", "--out", str(tmp_path / "m.yaml")])
+    printed = capsys.readouterr().out
+    assert code == 0 and printed.count("note:") == 1
+    assert "2 joint origin(s) of the chain lie beyond 10 m" in printed and "in mm?" in printed

@@ -276,3 +276,70 @@ def test_a_deflection_result_exports_its_rigid_part_at_the_mean_deflection(tiago
                  "--base", "base_footprint", "--tip", "wrist_ft_tool_link",
                  "--out", str(out)]) == 0
     assert "the arm at the fitted poses' mean deflection" in capsys.readouterr().out
+
+
+SOLIDWORKS_STYLE = """\ufeff<?xml version="1.0" encoding="utf-8"?>\r
+<robot name = "sw"\r
+  xmlns:xacro="http://www.ros.org/wiki/xacro">\r
+  <link name="l0" />\r
+  <link name="l1"><inertial><inertia\r
+      ixx="1" ixy="0" ixz="0"\r
+      iyy="1" iyz="0" izz="1" /></inertial></link>\r
+  <link name="l2"/>\r
+  <link name="l3"/>\r
+  <transmission name="t"><joint name="j2"><hardwareInterface>E</hardwareInterface></joint>\r
+  </transmission>\r
+  <joint\r
+    name="j1"\r
+    type="revolute">\r
+    <origin\r
+      xyz="0 0 0.3"\r
+      rpy="0 0 0" />\r
+    <parent link="l0" /><child link="l1" />\r
+    <axis xyz="0 0 1" /><limit lower="-2" upper="2" effort="1" velocity="1"/>\r
+  </joint>\r
+  <joint name='j2' type='revolute'>\r
+    <parent link='l1'/>\r
+    <child link='l2'/>\r
+    <axis xyz='0 1 0'/>\r
+  </joint>\r
+  <joint name="j3" type="revolute"><parent link="l2"/><child link="l3"/><origin xyz="0.4 0 0.1"></origin><axis xyz="1 0 0"/></joint>\r
+</robot>\r
+"""
+
+
+def test_to_urdf_rewrites_only_the_changed_origin_tags(tmp_path, capsys):
+    """A SolidWorks-style file (BOM, CRLF, multi-line tags, 'name = ', mixed '/>' and ' />',
+    an unused xmlns:xacro, a transmission naming j2 before j2, j2 without <origin>, j3 with
+    '<origin ...></origin>'): the nominal arm writes it back byte for byte, and a calibrated
+    one changes the three origin tags alone. The ElementTree rewrite reformatted the
+    whole file (221 diff lines for 6 origins in an audit), dropped the BOM and the unused
+    namespace."""
+    urdf = tmp_path / "sw.urdf"
+    urdf.write_bytes(SOLIDWORKS_STYLE.encode("utf-8"))
+    arm_yaml = tmp_path / "arm.yaml"
+    assert cli(capsys, "model", "from-urdf", urdf, "--tip", "l3", "--out", arm_yaml)[0] == 0
+    out = tmp_path / "out.urdf"
+    assert cli(capsys, "model", "to-urdf", arm_yaml, "--urdf", urdf, "--base", "l0",
+               "--tip", "l3", "--out", out)[0] == 0
+    assert out.read_bytes() == urdf.read_bytes()
+    from probcal.dataset import load_arm, write_yaml_atomic
+    nominal = load_arm(arm_yaml)
+    arm = _perturbed(nominal, np.random.default_rng(4))
+    write_yaml_atomic(arm_yaml, arm.to_dict(arm.units))
+    assert cli(capsys, "model", "to-urdf", arm_yaml, "--urdf", urdf, "--base", "l0",
+               "--tip", "l3", "--out", out)[0] == 0
+    written = out.read_bytes()
+    assert written.startswith(b"\xef\xbb\xbf<?xml")
+    new, old = written.decode("utf-8-sig"), SOLIDWORKS_STYLE.lstrip("\ufeff")
+    origins = re.findall(r"<origin [^>]*/>", new)
+    assert len(origins) >= 2
+    strip = lambda t: re.sub(r"<origin\b.*?(/>|</origin>)", "<origin/>", t, flags=re.S)  # noqa: E731
+    assert strip(new).replace("<joint name='j2' type='revolute'>\r\n    <origin/>\r\n    ",
+                              "<joint name='j2' type='revolute'>\r\n    ") == strip(old)
+    assert "<transmission name=\"t\"><joint name=\"j2\"><hardwareInterface>" in new
+    chain = urdf_chain(parse_urdf(new), "l0", "l3")
+    cal = calibrated_chain(urdf_chain(parse_urdf(old), "l0", "l3"), arm)
+    q = random_q(chain, np.random.default_rng(2), 20)
+    T_urdf = urdf_forward(parse_urdf(new), q, "l0", "l3")
+    assert np.abs(T_urdf - cal.base2dh @ forward(arm, q) @ cal.tip2last).max() < 1e-9

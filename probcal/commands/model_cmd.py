@@ -24,7 +24,7 @@ def register(subparsers) -> None:
                     "DH frame 0 in the BASE link) and tip2last (pose of the TIP link in the "
                     "last DH frame n): T_base_tip(q) = base2dh T_0n(q) tip2last.")
     p.add_argument("urdf", metavar="ROBOT.urdf")
-    p.add_argument("--base", help="base link (default: the URDF's root link)")
+    p.add_argument("--base", help="base link (default: the root link above --tip)")
     p.add_argument("--tip", required=True, help="tip link (the link carrying the markers)")
     p.add_argument("--out", required=True, metavar="ARM.yaml", help="arm.yaml to write")
     p.add_argument("--units", default="m,rad", metavar="LENGTH,ANGLE",
@@ -59,7 +59,7 @@ def register(subparsers) -> None:
     t.add_argument("result", metavar="RESULT", help="result folder (or arm.yaml)")
     t.add_argument("--urdf", required=True, metavar="ROBOT.urdf",
                    help="the URDF the arm was converted from")
-    t.add_argument("--base", help="base link (default: the URDF's root link)")
+    t.add_argument("--base", help="base link (default: the root link above --tip)")
     t.add_argument("--tip", required=True, help="tip link (as given to from-urdf)")
     t.add_argument("--out", required=True, metavar="CALIBRATED.urdf",
                    help="URDF to write (atomically; may not be ROBOT.urdf itself)")
@@ -169,7 +169,7 @@ def run(args) -> int:
         frames_out = check_out(args.frames_out, "--frames-out",
                                {"the input URDF": args.urdf, "--out": args.out})
     model = read_urdf(args.urdf)
-    base = args.base or model.root
+    base = args.base or model.root_of(args.tip)
     chain = urdf_chain(model, base, args.tip, units=units, name=args.name,
                        hayati=not args.no_hayati)
     frames_data = None
@@ -261,7 +261,7 @@ def run_to_urdf(args) -> int:
     arm, frames, deflection, parameters = _load_arm_and_frames(result)
     units = arm.units
     model = read_urdf(urdf)
-    base = args.base or model.root
+    base = args.base or model.root_of(args.tip)
     chain = urdf_chain(model, base, args.tip, units=units, hayati=not args.no_hayati)
     differs = _check_converted_from(parameters, arm, chain, result)
     make_parent(out)
