@@ -155,6 +155,8 @@ def calibrate_with(dataset: Dataset, choices: Choices, methods=None, *,
     from probcal import selection
 
     choices.check()
+    if choices.predictive_cv or (choices.selecting and validation is None):
+        selection.check_fold_count(dataset, choices.folds)     # before any progress line
     kwargs = dict(kwargs)
     if choices.gravity is not None:
         kwargs["gravity"] = tuple(choices.gravity)

@@ -729,7 +729,12 @@ def read_header(file: Path) -> list[str]:
 
 
 def check_header_names(header: list[str], file) -> None:
-    """Every column of a CSV header named, and no name twice."""
+    """Every column of a CSV header named, and no name twice; not one column holding
+    another separator (';', tab, '|')."""
+    if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
+        sep = next(c for c in ";\t|" if c in header[0])
+        raise DatasetError(file, f"reads as one column: the file seems separated by {sep!r}; "
+                                 f"write it comma-separated with '.' decimals")
     for i, c in enumerate(header):
         if not c:
             raise DatasetError(file, f"column {i + 1} has an empty name")
@@ -765,6 +770,16 @@ def _check_columns(kind: str, header: list[str], arm: Arm, file) -> tuple[bool, 
 #: id and name cells (case-insensitive) that are a stringified missing value: str() of
 #: NaN, None and pandas.NA. A short id such as "NA" stays a name.
 MISSING_TEXTS = frozenset({"nan", "none", "<na>"})
+
+
+def check_sensor_name(option: str, name: str) -> None:
+    """A ProbcalError (one line, naming ``option``) for a tracker or marker name that a
+    dataset could not hold: empty, or one that reads back as a missing value."""
+    if not name.strip():
+        raise ProbcalError(None, f"{option} must be a name, got an empty one")
+    if name.strip().lower() in MISSING_TEXTS:
+        raise ProbcalError(None, f"{option} {name!r} reads back as a missing value from "
+                                 f"the CSV files: choose another name")
 
 
 def _id_column(s: pd.Series, name: str, file, integer: bool) -> pd.Series:
@@ -915,16 +930,41 @@ def check_position_scale(table: pd.DataFrame, arm: Arm, frames: "Frames", file, 
         offset = float(np.linalg.norm(frames.markers.get(str(marker), np.eye(4))[:3, 3]))
         bound = 2.0 * (far + offset)
         if not spread <= SPREAD_FACTOR * max(bound, 1e-3):
+            with np.errstate(over="ignore", invalid="ignore"):
+                off = np.nan_to_num(np.linalg.norm(P - np.median(P, axis=0), axis=1), nan=np.inf)
+            at = rows.index[int(np.argmax(off))]
+            where = f" (farthest: {_row(int(at))})" if isinstance(at, (int, np.integer)) else ""
             raise DatasetError(file, f"marker {marker!r} positions lie {shown} "
-                                     f"{unit} from their centre, but the arm and marker reach "
-                                     f"at most {bound / s:.4g} {unit}: positions in another "
+                                     f"{unit} from their centre{where}, but the arm and marker "
+                                     f"reach at most {bound / s:.4g} {unit}: positions in another "
                                      f"length unit than {stated}?")
         bound = 2.0 * (near + offset)
         if poses and len(rows) > 2 and spread < SPREAD_SHARE * bound:
+            still = _barely_moved(rows, arm, max(near, 1e-9))
+            if still:
+                raise DatasetError(file, f"marker {marker!r} positions lie at most "
+                                         f"{spread / s:.4g} {unit} from their centre: the arm "
+                                         f"barely moved ({still}); nothing to calibrate from")
             raise DatasetError(file, f"marker {marker!r} positions lie at most {spread / s:.4g} "
                                      f"{unit} from their centre over all poses, though the arm "
                                      f"and marker reach {bound / s:.4g} {unit}: positions in "
                                      f"another length unit than {stated}?")
+
+
+def _barely_moved(rows: pd.DataFrame, arm: Arm, reach: float) -> str | None:
+    """'every joint reading spans at most ...' when no joint of these rows (SI) moved the
+    marker by more than :data:`SPREAD_SHARE` of ``reach`` (a turn of ``SPREAD_SHARE`` rad,
+    a slide of that share of the reach), else None."""
+    span = np.array([float(np.ptp(rows[j.name].to_numpy(float))) for j in arm.joints])
+    turn = np.array([span[k] / reach if j.is_prismatic else span[k]
+                     for k, j in enumerate(arm.joints)])
+    if turn.max(initial=0.0) >= SPREAD_SHARE:
+        return None
+    k = int(np.argmax(turn))
+    j, u = arm.joints[k], arm.units
+    shown = span[k] / (u.length_scale if j.is_prismatic else u.angle_scale)
+    return (f"every joint's readings span at most {shown:.3g} "
+            f"{u.length if j.is_prismatic else u.angle} ({j.name})")
 
 
 def read_csv_checked(file: Path, **kwargs) -> pd.DataFrame:

@@ -122,11 +122,9 @@ def _read_wide_csv(path: Path) -> tuple[pd.DataFrame, list[int]]:
     if not path.is_file():
         raise DatasetError(path, "file not found")
     header = read_header(path)                    # stripped, BOM skipped
+    while len(header) > 1 and header[-1] == "":    # a delimiter at the end of the line
+        header.pop()
     check_header_names(header, path)
-    if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
-        sep = next(s for s in ";\t|" if s in header[0])
-        raise DatasetError(path, f"reads as one column: the file seems separated by "
-                                 f"{sep!r}; write it comma-separated with '.' decimals")
     lines, rows = [], []
     with open(path, newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)

@@ -149,6 +149,18 @@ class Candidate:
         return info
 
 
+def check_fold_count(dataset, folds: int) -> None:
+    """A CalibrationError naming the dataset unless 2 <= ``folds`` <= its number of poses
+    (a dataset without poses is left to the caller)."""
+    if dataset.poses is None:
+        return
+    n_poses = dataset.poses["pose"].nunique()
+    if not 2 <= folds <= n_poses:
+        raise CalibrationError(None if dataset.path is None else str(dataset.path),
+                               f"--folds must be between 2 and the number of poses "
+                               f"({n_poses}), got {folds}")
+
+
 def candidates(rungs=RUNGS, tolerances=DEFAULT_TOLERANCES) -> list[Candidate]:
     """The ladder in order; ``prior`` expands to one candidate per tolerance."""
     out = []
@@ -346,10 +358,8 @@ def select_model(dataset: Dataset, methods=None, *, validation: Dataset | None =
         raise CalibrationError(file, "model selection scores the open-loop marker positions: "
                                      "--methods must include open-loop")
     cands = candidates(rungs, tolerances)
-    n_poses = dataset.poses["pose"].nunique()
-    if validation is None and not 2 <= folds <= n_poses:
-        raise CalibrationError(file, f"--folds must be between 2 and the number of poses "
-                                     f"({n_poses}), got {folds}")
+    if validation is None:
+        check_fold_count(dataset, folds)
     if validation is not None:
         vfile = None if validation.path is None else str(validation.path)
         if validation.poses is None:
@@ -532,10 +542,7 @@ def predictive_variance_factor(dataset: Dataset, result: Result, methods=None, *
     differ = joints_differ(result.nominal_arm, dataset.arm)
     if differ:
         raise CalibrationError(file, f"not the result's arm: {differ}")
-    n_poses = dataset.poses["pose"].nunique()
-    if not 2 <= folds <= n_poses:
-        raise CalibrationError(file, f"--folds must be between 2 and the number of poses "
-                                     f"({n_poses}), got {folds}")
+    check_fold_count(dataset, folds)
     t0 = time.perf_counter()
     if result.deflection is not None and not kwargs.get("deflection"):
         # the result's own deflecting joints (not given: the folds would fit them rigid)

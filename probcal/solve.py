@@ -95,6 +95,27 @@ def identify(meas: Measurements, init: InitialValues, *, tol: float = 1e-7, robu
     return ident.expand(dh_columns, arm.n_params)
 
 
+def _reading_unit_hint(meas: Measurements) -> str:
+    """'; ... in rad in a deg file?' when the open-loop readings (SI) look like another
+    unit than arm.yaml's: every revolute one within +-3.14 deg in a deg arm, or every
+    prismatic one within 1 % of its limits' span in a mm arm (m read as mm)."""
+    batches = [b for _, _, b, _ in meas.pose_batches]
+    if not batches:
+        return ""
+    arm, Q = meas.arm, np.abs(np.concatenate([b.q for b in batches]))
+    rev = Q[:, arm.revolute_mask]
+    if arm.units.angle == "deg" and rev.size and 0 < rev.max() <= np.radians(np.pi):
+        return ("; every revolute reading lies within +-3.14 deg: readings in rad in a "
+                "deg dataset?")
+    if arm.units.length == "mm":
+        for k, j in enumerate(arm.joints):
+            if j.is_prismatic and j.limits is not None and \
+                    0 < Q[:, k].max() <= 0.01 * (j.limits[1] - j.limits[0]):
+                return (f"; joint {j.name} reads at most {Q[:, k].max() * 1000:.3g} mm, 1 % of "
+                        f"its limits' span: readings in m in a mm dataset?")
+    return ""
+
+
 #: a joint whose open-loop readings all lie within this many reading sigmas of each other
 #: did not move: its reading noise is no excitation
 STILL_SIGMAS = 10.0
@@ -277,7 +298,8 @@ def solve(meas: Measurements, init: InitialValues, *, nominal_frames=None, robus
     if optimizer.error() * 2.0 > 1e4 * max(rows, 1) and iterations == 0:
         raise CalibrationError(file, f"the optimizer could not improve on the initial values "
                                      f"(whitened residual RMS {np.sqrt(2 * optimizer.error() / rows):.3g}); "
-                                     f"check the nominal model, units and sensors.yaml")
+                                     f"check the nominal model, units and sensors.yaml"
+                                     f"{_reading_unit_hint(meas)}")
     est_keys = [k for k in problem.dh_keys if k is not None] + \
                [k for k, label, _ in problem.nuisance_keys
                 if label.startswith(("tracker.", "marker.")) or label in ("ft_sensor",

@@ -314,21 +314,27 @@ def test_the_summary_gives_small_lengths_of_a_metre_arm_in_mm():
     assert f"-> {after * 1e3:.4g} mm" in mm
 
 
-def test_a_joint_that_never_moved_determines_nothing_by_its_reading_noise():
-    """sarcos5 open loop with j1 held at 17 deg: its readings vary by their noise alone
-    (0.002 deg). Judged on them, j1.a and j1.alpha came out 'identifiable' with std 0.58 m
-    and 50 deg, the tracker frame with 0.6 m and 64 deg, at made-up values. Now the
-    joint counts as still: all of j1 is held (the tracker takes it), j2.theta_offset and
-    j2.d are the gauge, and the tracker frame is known to micrometres."""
+@pytest.mark.parametrize("still, held", [
+    (0, ("j1.theta_offset", "j1.d", "j1.a", "j1.alpha", "j2.theta_offset", "j2.d")),
+    (2, ("j3.a", "j3.alpha", "j4.theta_offset", "j4.d"))])
+def test_a_joint_that_never_moved_determines_nothing_by_its_reading_noise(still, held):
+    """sarcos5 open loop with j1 (or j3) held at 17 deg: its readings vary by their noise
+    alone (0.002 deg). Judged on them, j1.a and j1.alpha came out 'identifiable' with std
+    0.58 m and 50 deg, the tracker frame with 0.6 m and 64 deg (j3: j2.a 0.9 m, j3.alpha
+    79 deg, LM at its iteration limit), at made-up values. Now the joint counts as still:
+    its link's parameters that only its motion shows are held, and every standard
+    deviation left is small (the tracker's micrometres)."""
     rng = np.random.default_rng(8)
     q = rng.uniform(-1.2, 1.2, (60, 5))
-    q[:, 0] = np.radians(17.0)
+    q[:, still] = np.radians(17.0)
     ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 8, configurations=q)
     r = calibrate(ds)
     p = r.parameters.set_index("name")
-    for name in ("j1.theta_offset", "j1.d", "j1.a", "j1.alpha", "j2.theta_offset", "j2.d"):
+    for name in held:
         assert not p.loc[name, "identifiable"], name
     tracker = p[p.index.str.startswith("tracker.")]
     assert tracker["identifiable"].all()
     assert tracker["std"].max() < 1e-3                     # m and rad
+    assert p.loc[p["identifiable"].astype(bool), "std"].max() < 0.01   # m and rad
+    assert not r.fit.get("iteration_limit")
     assert r.fit["chi2"] / r.fit["dof"] < 1.5

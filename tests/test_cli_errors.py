@@ -2,11 +2,14 @@
 a dataset is not overwritten by a result (or a result by a dataset), options are checked
 before any work, and usage errors are one line too."""
 import shutil
+from dataclasses import replace
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from probcal.cli import main
+from probcal.units import Units
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +98,6 @@ def test_usage_errors_are_one_line(folders, capsys):
 
 
 def test_import_options_and_target(folders, capsys, tmp_path):
-    import numpy as np
     import pandas as pd
     from probcal.dataset import load
     ds = load(folders / "D")
@@ -108,7 +110,7 @@ def test_import_options_and_target(folders, capsys, tmp_path):
     for extra, phrases in ((["--position-sigma", "-1"], ["--position-sigma must be positive"]),
                            (["--position-sigma", "0"], ["--position-sigma must be positive"]),
                            (["--joint-sigma", "1mm"], ["--joint-sigma: '1mm' is not an angle"]),
-                           (["--tracker", " "], ["--tracker must name the tracker"]),
+                           (["--tracker", " "], ["--tracker must be a name"]),
                            (["--markers", "p1=x1,y1,z1", "--marker-prefix", "q"],
                             ["--marker-prefix"])):
         assert main(base + ["--out", str(tmp_path / "bad")] + extra) == 2
@@ -388,7 +390,6 @@ def test_sensor_frames_the_poses_cannot_determine_are_named_in_one_line(tmp_path
     j2 beside j3, then a slide): shifting the tracker along that direction and the marker
     back changes no pose. LM could not leave its start ('could not improve on the initial
     values; check the nominal model, units', which misled); now one line names the frames."""
-    import numpy as np
     from probcal.dataset import write
     from probcal.model.arm import Arm, Joint
     from probcal.simulate import simulate
@@ -408,3 +409,54 @@ def test_sensor_frames_the_poses_cannot_determine_are_named_in_one_line(tmp_path
     write(simulate(arm, ["open-loop"], "ideal", 3, configurations=q), tmp_path / "D2")
     assert run(["calibrate", str(tmp_path / "D2"), "--out", str(tmp_path / "R2"),
                 "--quiet"]) == 0
+
+
+def test_mistakes_found_by_an_audit_of_bad_input_are_one_line(folders, tmp_path, capsys):
+    """Each said something misleading, or nothing: a dataset whose arm.yaml says m for mm
+    numbers evaluated (RMSE 7.7e5 mm), ';'-separated poses.csv ('missing columns'), a tracker
+    named 'nan' (accepted, then refused by calibrate), all poses at one configuration
+    ('another length unit?'), joint readings in rad in a deg dataset ('check the nominal
+    model'), --folds 1 after a progress line, simulate's field names for its options, a
+    100 m design marker."""
+    D, R = folders / "D", folders / "R"
+    wrong = tmp_path / "wrong_unit"
+    shutil.copytree(D, wrong)
+    shutil.rmtree(wrong / "truth")
+    text = (wrong / "arm.yaml").read_text()
+    assert "length: m" in text
+    (wrong / "arm.yaml").write_text(text.replace("length: m", "length: mm"))
+    assert run(["evaluate", str(R), str(wrong)]) == 2
+    one_line_error(capsys, "arm.yaml", "times as long", "another length unit")
+    semi = tmp_path / "semi"
+    shutil.copytree(D, semi)
+    (semi / "poses.csv").write_text((semi / "poses.csv").read_text().replace(",", ";"))
+    assert run(["calibrate", str(semi), "--out", str(tmp_path / "r1")]) == 2
+    one_line_error(capsys, "poses.csv", "seems separated by ';'")
+    from probcal.dataset import load, write
+    ds = load(D)
+    still = ds.poses.copy()
+    names = ds.arm.joint_names
+    still[names] = still[names].iloc[0].to_numpy()
+    xyz = still[["x", "y", "z"]]
+    still[["x", "y", "z"]] = xyz.iloc[0].to_numpy() + np.random.default_rng(1).normal(
+        0.0, 1e-4, xyz.shape)                    # one configuration, measured 30 times
+    write(replace(ds, poses=still), tmp_path / "still")
+    assert run(["calibrate", str(tmp_path / "still"), "--out", str(tmp_path / "r2")]) == 2
+    one_line_error(capsys, "poses.csv", "the arm barely moved", "nothing to calibrate from")
+    rad = tmp_path / "rad"
+    write(replace(ds, arm=ds.arm.with_units(Units("m", "deg"))), rad)
+    poses = pd.read_csv(rad / "poses.csv")
+    poses[names] = np.radians(poses[names])                  # rad numbers in a deg file
+    poses.to_csv(rad / "poses.csv", index=False)
+    assert run(["calibrate", str(rad), "--out", str(tmp_path / "r3")]) == 2
+    one_line_error(capsys, "readings in rad in a deg dataset?")
+    assert run(["calibrate", str(D), "--out", str(tmp_path / "r4"), "--model", "auto",
+                "--folds", "1"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "--folds must be between 2" in captured.err
+    assert run(["simulate", "--arm", "sarcos5", "--methods", "cpa", "--cpa-points", "2",
+                "--out", str(tmp_path / "s")]) == 2
+    one_line_error(capsys, "--cpa-points must be at least 3")
+    assert run(["design", "--arm", "sarcos5", "--poses", "10", "--marker", "100,50,0",
+                "--out", str(tmp_path / "c.csv")]) == 2
+    one_line_error(capsys, "--marker 100,50,0", "a wrong length unit?")

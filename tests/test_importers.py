@@ -319,3 +319,24 @@ def test_a_huge_reading_is_one_error_without_numpy_warnings(tmp_path):
         with pytest.raises(DatasetError, match="marker 'p1' positions lie beyond 1e300"):
             import_wide(csv, small_arm(), tmp_path / "D", joint_map={"j1": "a", "j2": "b"},
                         length_unit="mm")
+
+
+def test_a_delimiter_ending_every_line_and_a_missing_value_name(tmp_path, capsys):
+    """docs/real-robot.md: a delimiter at the end of every line is fine (the header's empty
+    last name was refused); a --tracker or marker name that reads back as a missing value
+    ('nan') is refused at import (it was written, and calibrate then refused the dataset)."""
+    arm_yaml = tmp_path / "arm.yaml"
+    assert main(["model", "from-urdf", str(TIAGO / "tiago.urdf"), "--tip", "arm_7_link",
+                 "--out", str(arm_yaml)]) == 0
+    trailing = tmp_path / "trailing.csv"
+    trailing.write_text("".join(line + ",\n" for line in TRAIN.read_text().splitlines()))
+    assert main(["import", "wide", str(trailing), "--arm", str(arm_yaml), "--out",
+                 str(tmp_path / "d")]) == 0
+    assert ds.load(tmp_path / "d").poses["pose"].nunique() == 37
+    capsys.readouterr()
+    for option in (["--tracker", "nan"], ["--markers", "None=x1,y1,z1"]):
+        assert main(["import", "wide", str(TRAIN), "--arm", str(arm_yaml), "--out",
+                     str(tmp_path / "e"), *option]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "reads back as a missing value" in err and "\n" not in err, err
+        assert not (tmp_path / "e").exists()

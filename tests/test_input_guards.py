@@ -95,7 +95,7 @@ def test_option_values_and_names_that_cannot_work(folders, tmp_path, capsys):
     one_line_error(capsys, "--seed", "at least 0")
     assert run(["simulate", "--arm", "sarcos5", "--methods", "jmm", "--jmm-torque", "inf",
                 "--out", str(tmp_path / "J")]) == 2
-    one_line_error(capsys, "jmm_torque", "finite")
+    one_line_error(capsys, "--jmm-torque must be a finite number")
     assert not (tmp_path / "J").exists()
     arm = yaml.safe_load((folders / "D" / "arm.yaml").read_text())
     arm["joints"][0]["name"] = "x"                         # a column of poses.csv

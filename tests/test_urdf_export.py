@@ -343,3 +343,17 @@ def test_to_urdf_rewrites_only_the_changed_origin_tags(tmp_path, capsys):
     q = random_q(chain, np.random.default_rng(2), 20)
     T_urdf = urdf_forward(parse_urdf(new), q, "l0", "l3")
     assert np.abs(T_urdf - cal.base2dh @ forward(arm, q) @ cal.tip2last).max() < 1e-9
+
+
+def test_to_urdf_refuses_a_urdf_with_an_origin_in_mm(tiago_result, tmp_path, capsys):
+    """One <origin> typed in mm (125 for 0.125) converted to a chain 160 times RESULT's
+    size; to-urdf printed a note and wrote a junk URDF (the tracker 130 m up)."""
+    text = TIAGO_URDF.read_text()
+    assert text.count('xyz="0.125 0.0195 -0.031"') == 1
+    bad = tmp_path / "mm.urdf"
+    bad.write_text(text.replace('xyz="0.125 0.0195 -0.031"', 'xyz="125 19.5 -31"'))
+    out = tmp_path / "c.urdf"
+    code, err = cli(capsys, "model", "to-urdf", tiago_result / "result", "--urdf", bad, "--base",
+                    "base_footprint", "--tip", "wrist_ft_tool_link", "--out", out)
+    assert code == 2 and "times as long as RESULT's" in err and "\n" not in err
+    assert not out.exists()

@@ -99,6 +99,12 @@ def run(args) -> int:
     arm = resolve_arm(args.arm)
     rng = np.random.default_rng(args.seed)
     marker = None if args.marker is None else args.marker * arm.units.length_scale
+    reach = sum(float(np.hypot(j.a, j.d)) for j in arm.joints)                  # SI
+    if marker is not None and reach > 0 and np.linalg.norm(marker) > 3 * reach:
+        raise ProbcalError(None, f"--marker {','.join(f'{v:g}' for v in args.marker)} lies "
+                                 f"farther from the last link than 3 times the arm's reach "
+                                 f"({reach / arm.units.length_scale:.4g} "
+                                 f"{arm.units.length}): a wrong length unit?")
     _check_memory(arm, args, marker)
     candidates = candidate_configurations(arm, args.candidates, rng)
     design = design_poses(arm, args.poses, candidates, index=args.index, method=args.method,

@@ -62,8 +62,10 @@ def run(args) -> int:
     if args.markers and args.marker_prefix is not None:
         raise ProbcalError(None, "--marker-prefix names the --marker-groups auto markers; "
                                  "--markers names its own")
-    if args.tracker is not None and not args.tracker.strip():
-        raise ProbcalError(None, "--tracker must name the tracker, got an empty name")
+    if args.tracker is not None:
+        ds.check_sensor_name("--tracker", args.tracker)
+    for entry in args.markers or ():
+        ds.check_sensor_name("--markers", entry.split("=", 1)[0])
     ds.check_replaceable(args.out, foreign=ds.NOT_A_DATASET, own=ds.DATASET_OWN)
 
     def sigma(option, text, kind, unit):

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from probcal.errors import ProbcalError
+from probcal.model.arm import SIZE_RATIO
 from probcal.units import UnitError, Units
 
 
@@ -147,6 +148,11 @@ def _frame_options(args) -> tuple[str, list[str], np.ndarray | None]:
         raise ProbcalError(None, f"{', '.join(given)} without --frames-out: they only go "
                                  f"into the frames file")
     markers = args.markers or ["poses"]
+    from probcal.dataset import check_sensor_name
+    for option, names in (("--tracker", [args.tracker] if args.tracker is not None else []),
+                          ("--markers", markers)):
+        for name in names:
+            check_sensor_name(option, name)
     twice = sorted({m for m in markers if markers.count(m) > 1})
     if twice:
         raise ProbcalError(None, f"--markers: {', '.join(twice)} given more than once")
@@ -231,6 +237,11 @@ def _check_converted_from(parameters, arm, chain, result: Path) -> str | None:
     units = arm.units
     nominal = dict(zip(parameters["name"], parameters["nominal"]))
     converted = chain.arm
+    size = [sum(abs(j.a) + abs(j.d) for j in x.joints) for x in (arm, converted)]     # SI
+    if min(size) > 0 and max(size) >= SIZE_RATIO * min(size):
+        raise ProbcalError(chain.file, f"the chain {chain.base} -> {chain.tip} converts to "
+                                       f"links {size[1] / size[0]:.3g} times as long as "
+                                       f"RESULT's: an <origin> in another unit than metres?")
     missing = [n for n in converted.param_names if n not in nominal]
     if missing:
         raise ProbcalError(result / "parameters.csv",

@@ -100,6 +100,21 @@ def _tool_deflection(text: str) -> tuple:
     return name.strip(), c, b
 
 
+#: simulate's option fields that the command line sets, by their option
+OPTION_OF = {"poses": "--poses", "markers": "--markers", "cpa_points": "--cpa-points",
+             "jmm_repeats": "--jmm-repeats", "jmm_torque": "--jmm-torque",
+             "preload": "--preload", "holdout": "--holdout"}
+
+
+def _with_option_names(e: ProbcalError) -> ProbcalError:
+    """``e`` with a leading 'simulate: cpa_points ...' said as '--cpa-points ...'."""
+    head, _, rest = e.message.partition(" ")
+    name = rest.split(" ", 1)[0]
+    if head == "simulate:" and name in OPTION_OF:
+        return type(e)(e.file, OPTION_OF[name] + rest[len(name):])
+    return e
+
+
 def run(args) -> int:
     from probcal.arms import resolve_arm
     from probcal.dataset import DATASET_OWN, NOT_A_DATASET, check_replaceable, write
@@ -141,11 +156,15 @@ def run(args) -> int:
         kwargs["configurations"] = planned
     check_replaceable(args.out, foreign=NOT_A_DATASET, own=DATASET_OWN)   # before the work
     held = None
-    if args.holdout is None:
-        ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)
-    else:
-        ds, held = simulate_holdout(arm, args.methods, args.profile, args.seed,
-                                    args.holdout, **kwargs)
+    try:
+        if args.holdout is None:
+            ds = simulate(arm, args.methods, args.profile, args.seed, **kwargs)
+        else:
+            ds, held = simulate_holdout(arm, args.methods, args.profile, args.seed,
+                                        args.holdout, **kwargs)
+    except ProbcalError as e:
+        raise _with_option_names(e) from None
+    if held is not None:
         held_out = Path(args.holdout_out or f"{str(args.out).rstrip('/')}-holdout")
         if held_out.resolve() == Path(args.out).resolve():
             raise ProbcalError(None, f"--holdout-out {held_out} is the --out folder")

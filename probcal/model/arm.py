@@ -267,14 +267,26 @@ def joint_scales(arm: Arm, units: Units | None = None) -> np.ndarray:
     return np.array([u.length_scale if j.is_prismatic else u.angle_scale for j in arm.joints])
 
 
+#: two models of one arm whose link lengths differ by this factor or more are in two
+#: length units (m and mm: 1000), not two calibrations
+SIZE_RATIO = 20.0
+
+
 def joints_differ(arm: Arm, other: Arm) -> str | None:
-    """How ``other``'s joints differ from ``arm``'s (names, order, types), or None."""
+    """How ``other``'s joints differ from ``arm``'s (names, order, types, or a size
+    :data:`SIZE_RATIO` times another: a wrong length unit), or None."""
     if [j.name for j in other.joints] != [j.name for j in arm.joints]:
         return (f"joints ({', '.join(other.joint_names)}) are not "
                 f"({', '.join(arm.joint_names)})")
     for a, b in zip(arm.joints, other.joints):
         if a.type != b.type:
             return f"joint {b.name!r} is {b.type}, not {a.type}"
+    size = [sum(abs(j.a) + abs(j.d) for j in x.joints) for x in (arm, other)]   # SI
+    if min(size) > 0 and max(size) >= SIZE_RATIO * min(size):
+        return (f"its links are {size[1] / size[0]:.3g} times as long "
+                f"({size[1] / other.units.length_scale:.4g} {other.units.length} against "
+                f"{size[0] / other.units.length_scale:.4g}): numbers in another length unit "
+                f"than its arm.yaml says?")
     return None
 
 
