@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from probcal.dataset import Dataset
 from probcal.errors import ProbcalError
 from probcal.selection import MODELS
-from probcal.units import Units
+from probcal.units import Units, shown_length
 
 #: rad: a joint-reading sigma above this is taken for a wrong unit (28.6 deg)
 MAX_JOINT_SIGMA = 0.5
@@ -119,6 +119,14 @@ def rounds_text(rounds: list, units: Units, criterion: str | None = None) -> str
     """fit.yaml ``choice_rounds`` as aligned lines (the tables above are the chosen
     round's). ``criterion``: what the scores are ('validation' or 'cross-validation')."""
     from probcal.selection import _length
+
+    def model(r) -> str:              # a prior's tolerance in the terminal's units (mm)
+        tol = r.get("tolerance")
+        if not tol:
+            return r["model"]
+        length, name = shown_length(tol["length"], units.length)
+        return f"prior {length:.4g} {name} / {tol['angle']:.4g} {units.angle}"
+    rounds = [{**r, "model": model(r)} for r in rounds]
     w = max([len("model")] + [len(r["model"]) for r in rounds])
     head = {"validation": "valid. RMSE", "cross-validation": "CV RMSE"}.get(criterion,
                                                                               "score")
@@ -218,9 +226,13 @@ class _Round:
         """fit.yaml's ``choice_rounds`` row (the dataset's units)."""
         from probcal import selection
         rung, _ = selection._candidate_of(self.result)
-        return {"joint_sigma": float(self.dataset.sensors.joints["sigma"]) / units.angle_scale,
-                "model": rung.label(units), "deflection": list(self.joints),
-                "score_rmse": self.score / units.length_scale, "chosen": bool(chosen)}
+        entry = {"joint_sigma": float(self.dataset.sensors.joints["sigma"]) / units.angle_scale,
+                 "model": rung.label(units), "deflection": list(self.joints),
+                 "score_rmse": self.score / units.length_scale, "chosen": bool(chosen)}
+        if rung.tolerance is not None:
+            entry["tolerance"] = {"length": rung.tolerance[0] / units.length_scale,
+                                  "angle": rung.tolerance[1] / units.angle_scale}
+        return entry
 
 
 def _one_round(dataset, choices: Choices, methods, validation, kwargs: dict,

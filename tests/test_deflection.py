@@ -472,6 +472,12 @@ def test_auto_deflection_with_auto_model_chooses_them_again_together():
     assert result.fit["model"]["name"] == "prior"
     assert [result.arm.joints[j].name for j in result.deflection.joints] == ["j2"]
     assert result.fit["p_value"] > 1e-3
+    # the terminal's table prints the prior's tolerance in mm (fit.yaml: the arm's m)
+    from probcal.choices import rounds_text
+    tol = best[0]["tolerance"]
+    assert best[0]["model"] == f"prior {tol['length']:.4g} m / {tol['angle']:.4g} deg"
+    shown = f"prior {tol['length'] * 1000:.4g} mm / {tol['angle']:.4g} deg"
+    assert shown in rounds_text(rounds, ds.arm.units)
     scores = trial_scores(result.parameters, result.covariance,
                           comparable_truth(ds, result.deflection), result.arm)
     assert scores["nees"] < 3 * scores["nees_dof"], scores
