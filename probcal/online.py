@@ -38,8 +38,12 @@ the nominal arm, :func:`probcal.problem.initial_values`) and the identifiable pa
 (:func:`probcal.identifiability.find_identifiable` on the linearized warm-up graph, as
 :func:`probcal.solve.solve` does on all the data). A few dozen generic poses already show
 every structural non-identifiability, so this is the set the batch finds; the parameters
-held at nominal stay held for the rest of the stream. ISAM2 then takes the warm-up chunks
-in one update; the EKF filters them chunk by chunk from its prior.
+held at nominal stay held for the rest of the stream. So the warm-up also waits for as
+many residual rows as unknowns and for every joint to move (:func:`probcal.solve.still_joints`;
+at most :data:`WARMUP_STRETCH` times ``warmup`` (at least 30) poses, then a still joint is held as batch
+holds it), and a later chunk that moves a joint the warm-up held still is refused. ISAM2
+then takes the warm-up chunks in one update; the EKF filters them chunk by chunk from its
+prior.
 
 Change detection: before a chunk is used, its innovation ``y`` (whitened residual at the
 current estimate, sign flipped) is tested with the normalized innovation squared
@@ -64,7 +68,8 @@ from probcal.errors import ProbcalError
 from probcal.factors.pose_tracker import make_pose_factor, pose_residuals
 from probcal.graph import build
 from probcal.problem import initial_values, measurements
-from probcal.solve import POSE_FIELDS, identify, pose_param_jacobian
+from probcal.solve import (POSE_FIELDS, STILL_SIGMAS, identify, pose_param_jacobian,
+                           still_joints)
 from probcal.spatial import matrix_to_rpy
 
 DEG = np.pi / 180.0
@@ -73,11 +78,24 @@ PRIOR_SIGMA = {"length": 0.01, "angle": 1.0 * DEG, "frame_position": 0.05,
                "frame_angle": 3.0 * DEG}
 
 
+#: a warm-up waits for every joint to move until it holds this many times ``warmup`` poses
+#: (``warmup`` counted as at least 30)
+WARMUP_STRETCH = 4
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
+def _check_count(name: str, v, least: int) -> None:
+    if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least):
+        raise ProbcalError(None, f"{name} must be an integer of at least {least}, got {v!r}")
+
+
 def chunks(poses: pd.DataFrame, size: int) -> list[pd.DataFrame]:
     """The stream cut into chunks of ``size`` consecutive poses (in order of first
     appearance of their ``pose`` id; a pose's rows stay together)."""
-    if size < 1:
-        raise ProbcalError(None, f"chunk size must be at least 1, got {size}")
+    _check_count("chunk size", size, 1)
     ids = pd.unique(poses["pose"])
     return [poses[poses["pose"].isin(ids[i:i + size])] for i in range(0, len(ids), size)]
 
@@ -108,10 +126,11 @@ class _Online:
 
     def __init__(self, template: Dataset, *, warmup: int = 30, alarm: float = 0.999,
                  tol: float = 1e-7):
-        if warmup < 1:
-            raise ProbcalError(None, f"warmup must be at least 1 pose, got {warmup}")
-        if not 0.0 < alarm < 1.0:
-            raise ProbcalError(None, f"alarm must be in (0, 1), got {alarm}")
+        _check_count("warmup", warmup, 1)
+        if not (_is_number(alarm) and 0.0 < alarm < 1.0):
+            raise ProbcalError(None, f"alarm must be in (0, 1), got {alarm!r}")
+        if not (_is_number(tol) and 0.0 < tol < 1.0):
+            raise ProbcalError(None, f"tol must be in (0, 1), got {tol!r}")
         from probcal.dataset import as_dataset
         template = as_dataset(template, "template")
         self.template = template
@@ -124,6 +143,7 @@ class _Online:
         self.chunks_ = 0                       # chunks taken (empty ones are not counted)
         self.n_poses_ = 0
         self.ready_ = False
+        self._seen: set = set()                # pose ids taken
 
     # --- stream ----------------------------------------------------------------------
     def update(self, poses: pd.DataFrame) -> list[Step]:
@@ -131,21 +151,65 @@ class _Online:
         warming up, one per buffered chunk when the warm-up completes, else one. A chunk
         that is not a valid poses table (:meth:`check_chunk`) raises ProbcalError and is
         not used: the estimator stays as it was."""
-        if len(poses) == 0:
+        if isinstance(poses, pd.DataFrame) and len(poses) == 0:
             return []
         poses = self.check_chunk(poses)
-        self.chunks_ += 1
         if self.ready_:
-            steps = [self._step(poses)]
-        else:
-            self._buffer.append(poses)
-            if sum(p["pose"].nunique() for p in self._buffer) < self.warmup:
-                return []
-            self._setup(pd.concat(self._buffer, ignore_index=True))
-            buffered, self._buffer = self._buffer, []
-            self.ready_ = True
-            steps = self._start(buffered)
-        return steps
+            self._check_still(poses)
+            self._take(poses)
+            return [self._step(poses)]
+        self._take(poses)
+        self._buffer.append(poses)
+        n = sum(p["pose"].nunique() for p in self._buffer)
+        if n < self.warmup or not self._warm(n):
+            return []
+        return self._begin()
+
+    def _take(self, poses: pd.DataFrame) -> None:
+        self.chunks_ += 1
+        self._seen.update(poses["pose"].tolist())
+
+    def _warm(self, n: int) -> bool:
+        """Whether the buffered poses (``n`` of them, at least ``warmup``) can fix the
+        parameters held for the stream: as many residual rows as unknowns, and every
+        joint moved (:func:`probcal.solve.still_joints`) or :data:`WARMUP_STRETCH` times
+        ``warmup`` (at least 30) poses waited for (a joint still until then is held, as
+        batch holds a joint that never moves)."""
+        meas = measurements(self._view(pd.concat(self._buffer, ignore_index=True)),
+                            ["open-loop"])
+        rows = sum(b.dim for _, _, b, _ in meas.pose_batches)
+        frames = 6 * len({t for t, _, _, _ in meas.pose_batches}) + sum(
+            6 if b.has_orientation else 3 for _, _, b, _ in
+            {m: (t, m, b, i) for t, m, b, i in meas.pose_batches}.values())
+        if rows < self.template.arm.n_params + frames:
+            return False
+        return not still_joints(meas).any() or n >= WARMUP_STRETCH * max(self.warmup, 30)
+
+    def _begin(self) -> list[Step]:
+        """End the warm-up on the buffered chunks: set up, then take them."""
+        warm = pd.concat(self._buffer, ignore_index=True)
+        self._setup(warm)
+        meas = measurements(self._view(warm), ["open-loop"])
+        self.still_ = still_joints(meas)
+        self._still_at = np.concatenate([b.q for _, _, b, _ in meas.pose_batches]).mean(axis=0)
+        self._still_sigma = meas.joint_sigma
+        buffered, self._buffer = self._buffer, []
+        self.ready_ = True
+        return self._start(buffered)
+
+    def _check_still(self, poses: pd.DataFrame) -> None:
+        """A ProbcalError if the chunk moves a joint that the warm-up did not move: the
+        parameters only its motion shows were held for the whole stream."""
+        arm = self.template.arm
+        for j in np.flatnonzero(self.still_):
+            name = arm.joint_names[j]
+            moved = np.abs(poses[name].to_numpy(float) - self._still_at[j]) > \
+                STILL_SIGMAS * self._still_sigma[j]
+            if moved.any():
+                raise ProbcalError(None, f"chunk {self.chunks_ + 1}: joint {name} moves, but "
+                                         f"it did not in the warm-up, so the parameters only "
+                                         f"its motion shows are held for the whole stream; "
+                                         f"restart with a warm-up that moves every joint")
 
     def check_chunk(self, poses: pd.DataFrame) -> pd.DataFrame:
         """The chunk as the estimators need it: ``pose``, the template arm's joint columns
@@ -155,6 +219,7 @@ class _Online:
         ProbcalError naming the chunk and what is wrong."""
         from probcal.dataset import QUAT, beyond_limits, limits_text, numeric_values
         arm = self.template.arm
+        from probcal.dataset import MISSING_TEXTS
         where = f"chunk {self.chunks_ + 1}"
         if not isinstance(poses, pd.DataFrame):
             raise ProbcalError(None, f"{where}: a poses table (pandas DataFrame) is needed, "
@@ -178,11 +243,36 @@ class _Online:
             i, j = hit
             raise ProbcalError(None, f"{where}: pose {_plain_text(poses['pose'].iloc[i])}: "
                                      f"{limits_text(arm, j, values[i, j], arm.units)}")
+        if quat:
+            k = numeric.index("qw")
+            zero = np.linalg.norm(values[:, k:k + 4], axis=1) < 1e-12
+            if zero.any():
+                raise ProbcalError(None, f"{where}: pose "
+                                         f"{_plain_text(poses['pose'].iloc[int(np.argmax(zero))])}"
+                                         f": quaternion (qw, qx, qy, qz) has zero norm")
+        ids = poses["pose"]
+        bad = ids.isna().to_numpy() | ids.astype(str).str.strip().str.lower().isin(
+            MISSING_TEXTS | {""}).to_numpy()
+        if bad.any():
+            raise ProbcalError(None, f"{where}: a pose id reads "
+                                     f"{_plain_text(ids.iloc[int(np.argmax(bad))])}, not an id")
+        again = [p for p in pd.unique(ids) if p in self._seen]
+        if again:
+            raise ProbcalError(None, f"{where}: pose {_plain_text(again[0])} was streamed "
+                                     f"before: each pose is taken once")
         out = poses.copy()
         out[numeric] = values
         for c in ("tracker", "marker"):
             if c not in out.columns:
                 out[c] = "poses"
+            names = out[c]
+            bad = names.isna().to_numpy() | names.astype(str).str.strip().str.lower().isin(
+                MISSING_TEXTS | {""}).to_numpy()
+            if bad.any():
+                raise ProbcalError(None, f"{where}: pose "
+                                         f"{_plain_text(ids.iloc[int(np.argmax(bad))])}: {c} "
+                                         f"reads {_plain_text(names.iloc[int(np.argmax(bad))])}"
+                                         f", not a name")
         return out
 
     def run(self, poses: pd.DataFrame, chunk: int = 10) -> "_Online":
@@ -192,10 +282,14 @@ class _Online:
         return self.finish()
 
     def finish(self) -> "_Online":
+        """End the stream (a warm-up still waiting for rows or a joint to move ends on
+        what was streamed, if that is at least ``warmup`` poses)."""
         if not self.ready_:
             n = sum(p["pose"].nunique() for p in self._buffer)
-            raise ProbcalError(self.template.path, f"only {n} poses streamed: the warm-up "
-                                                   f"needs {self.warmup}")
+            if n < self.warmup:
+                raise ProbcalError(self.template.path, f"only {n} poses streamed: the "
+                                                       f"warm-up needs {self.warmup}")
+            self._begin()
         return self
 
     # --- setup -----------------------------------------------------------------------
@@ -306,6 +400,7 @@ class _Online:
     @property
     def arm_(self):
         """The calibrated arm at the current estimate (held parameters at nominal)."""
+        self._check_ready()
         free_vals, _, _, _ = self._state()
         return self.init_.arm.with_params(self.layout_.full_params(free_vals))
 
@@ -322,8 +417,14 @@ class ISAM2Calibrator(_Online):
                  wildfire_threshold: float = 0.0, max_iterations: int = 20,
                  window: int | None = 10, tol: float = 1e-7):
         super().__init__(template, warmup=warmup, alarm=alarm, tol=tol)
-        if window is not None and window < 0:
-            raise ProbcalError(None, f"window must be at least 0 chunks (or None), got {window}")
+        if window is not None:
+            _check_count("window", window, 0)
+        _check_count("relinearize_skip", relinearize_skip, 1)
+        _check_count("max_iterations", max_iterations, 1)
+        for name, v in (("relinearize_threshold", relinearize_threshold),
+                        ("wildfire_threshold", wildfire_threshold)):
+            if not (_is_number(v) and np.isfinite(v) and v >= 0):
+                raise ProbcalError(None, f"{name} must be a finite number >= 0, got {v!r}")
         self.window = window
         self.relinearize_threshold = relinearize_threshold
         self.relinearize_skip = relinearize_skip
@@ -474,8 +575,17 @@ class EKFCalibrator(_Online):
                  prior_sigma: dict | None = None, process_noise: float = 0.0,
                  tol: float = 1e-7):
         super().__init__(template, warmup=warmup, alarm=alarm, tol=tol)
-        self.prior_sigma = {**PRIOR_SIGMA, **(prior_sigma or {})}
-        if not (np.isfinite(process_noise) and process_noise >= 0):
+        prior_sigma = dict(prior_sigma or {})
+        unknown = sorted(set(prior_sigma) - set(PRIOR_SIGMA))
+        if unknown:
+            raise ProbcalError(None, f"prior_sigma: unknown key(s) {', '.join(unknown)} (use "
+                                     f"{', '.join(PRIOR_SIGMA)})")
+        for key, v in prior_sigma.items():
+            if not (_is_number(v) and np.isfinite(v) and v > 0):
+                raise ProbcalError(None, f"prior_sigma[{key!r}] must be a positive number "
+                                         f"(SI), got {v!r}")
+        self.prior_sigma = {**PRIOR_SIGMA, **prior_sigma}
+        if not (_is_number(process_noise) and np.isfinite(process_noise) and process_noise >= 0):
             raise ProbcalError(None, f"process_noise must be a finite number >= 0, got "
                                      f"{process_noise!r}")
         self.process_noise = float(process_noise)
@@ -589,9 +699,15 @@ class EKFCalibrator(_Online):
 def run_online(dataset: Dataset, method: str = "isam2", chunk: int = 10, **options) -> _Online:
     """Stream ``dataset.poses`` in chunks of ``chunk`` poses through ``method`` (``isam2``
     or ``ekf``; ``options`` go to its class) and return the finished estimator."""
+    import inspect
     classes = {"isam2": ISAM2Calibrator, "ekf": EKFCalibrator}
     if method not in classes:
         raise ProbcalError(None, f"unknown online method {method!r} (use isam2 or ekf)")
+    known = [k for k in inspect.signature(classes[method]).parameters if k != "template"]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ProbcalError(None, f"unknown option(s) {', '.join(unknown)} for {method} (it "
+                                 f"takes {', '.join(known)})")
     from probcal.dataset import as_dataset
     dataset = as_dataset(dataset)
     if dataset.poses is None:

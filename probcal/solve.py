@@ -121,6 +121,17 @@ def _reading_unit_hint(meas: Measurements) -> str:
 STILL_SIGMAS = 10.0
 
 
+def still_joints(meas: Measurements) -> np.ndarray:
+    """(n,) bool: the joints whose open-loop readings all lie within :data:`STILL_SIGMAS`
+    reading sigmas of each other (did not move; all False without poses)."""
+    batches = [b for _, _, b, _ in meas.pose_batches]
+    if not batches:
+        return np.zeros(meas.arm.n, dtype=bool)
+    Q = np.concatenate([b.q for b in batches])
+    sigma = np.max([b.joint_sigma for b in batches], axis=0)
+    return np.ptp(Q, axis=0) <= STILL_SIGMAS * sigma
+
+
 def _still_joints_still(meas: Measurements) -> Measurements:
     """``meas`` with the open-loop readings of every joint that did not move (all its
     readings within :data:`STILL_SIGMAS` sigmas) set to their mean. Judged on the noisy
@@ -131,8 +142,7 @@ def _still_joints_still(meas: Measurements) -> Measurements:
     if not batches:
         return meas
     Q = np.concatenate([b.q for b in batches])
-    sigma = np.max([b.joint_sigma for b in batches], axis=0)
-    still = np.ptp(Q, axis=0) <= STILL_SIGMAS * sigma
+    still = still_joints(meas)
     if not still.any():
         return meas
     mean = Q.mean(axis=0)

@@ -223,3 +223,77 @@ def test_isam2_holds_a_bounded_number_of_factors(stream):
     zf, _, _ = _compare(folded, batch)
     zn, _, _ = _compare(full.finish(), batch)
     assert abs(zf - zn) < 1e-4, (zf, zn)
+
+
+@pytest.mark.parametrize("method", ["isam2", "ekf"])
+def test_the_warm_up_waits_for_every_joint_to_move_and_for_enough_rows(stream, method):
+    """From an outside audit: with j1 still for the first 40 poses the warm-up held j1.a,
+    j1.alpha, j2.d and j2.theta_offset for the whole stream (83 batch std off at the end,
+    21 of 23 chunks flagged); with warmup=3 it held 14 of 20 DH parameters (the EKF raised
+    a raw ValueError). The warm-up now waits until j1 moves, and for as many rows as
+    unknowns: both end where batch does, with its held set and no alarm."""
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-1.2, 1.2, (250, 5))
+    q[:40, 0] = 0.3
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 1, configurations=q)
+    moving, moving_batch = stream
+    for online, batch, first in ((run_online(ds, method, chunk=10), calibrate(ds), 50),
+                                 (run_online(moving, method, chunk=1, warmup=3), moving_batch,
+                                  10)):
+        _same_identifiable(online, batch)
+        assert _compare(online, batch)[0] < 0.2
+        assert not online.steps["flagged"].any()
+        if method == "isam2":                 # its first step takes the whole warm-up
+            assert online.steps["n_poses"].iloc[0] == first
+
+
+def test_a_joint_still_through_the_stretched_warm_up_is_held_and_may_not_move_later():
+    """j1 still for 130 poses (beyond 4 x warmup): the warm-up ends at 120 poses with j1
+    held as batch would hold it, and the chunk that then moves j1 is refused in one line."""
+    rng = np.random.default_rng(2)
+    q = rng.uniform(-1.2, 1.2, (160, 5))
+    q[:130, 0] = 0.3
+    ds = simulate(builtin_arm("sarcos5"), ["open-loop"], "ideal", 2, configurations=q)
+    est = EKFCalibrator(ds)
+    cs = chunks(ds.poses, 10)
+    for c in cs[:13]:
+        est.update(c)
+    assert est.ready_ and est.steps["n_poses"].iloc[-1] == 130
+    p, _ = est.estimate()
+    held = set(est.init_.arm.param_names) - set(p.loc[p["identifiable"], "name"])
+    assert {"j1.theta_offset", "j1.d", "j1.a", "j1.alpha"} <= held
+    with pytest.raises(ProbcalError, match="joint j1 moves, but it did not in the warm-up"):
+        est.update(cs[13])
+
+
+def test_chunks_and_options_the_stream_cannot_use_are_one_line(stream):
+    """A zero quaternion chunk is refused before ISAM2 sees it (it raised GTSAM's
+    'Indeterminate linear system' and every later call failed); a pose streamed twice,
+    non-integer counts, unknown options and an estimate before the warm-up too."""
+    from probcal.online import ISAM2Calibrator
+    ds, _ = stream
+    ur5 = simulate(builtin_arm("ur5"), ["open-loop"], "ideal", 3, poses=60, orientation=True)
+    est = ISAM2Calibrator(ur5)
+    cs = chunks(ur5.poses, 10)
+    for k, c in enumerate(cs):
+        if k == 4:
+            bad = c.copy()
+            bad.loc[bad.index[0], ["qw", "qx", "qy", "qz"]] = 0.0
+            with pytest.raises(ProbcalError, match="quaternion .* has zero norm"):
+                est.update(bad)
+        est.update(c)
+    with pytest.raises(ProbcalError, match="was streamed before"):
+        est.update(cs[-1])
+    est.finish()
+    assert np.isfinite(est.estimate()[0]["std"].dropna()).all()
+    with pytest.raises(ProbcalError, match="still warming up"):
+        EKFCalibrator(ds).arm_
+    for cls, kwargs, match in ((ISAM2Calibrator, {"warmup": 2.5}, "warmup must be an integer"),
+                               (ISAM2Calibrator, {"max_iterations": -3}, "max_iterations"),
+                               (ISAM2Calibrator, {"relinearize_threshold": -1}, ">= 0"),
+                               (EKFCalibrator, {"prior_sigma": {"lenght": 1.0}}, "unknown key"),
+                               (EKFCalibrator, {"prior_sigma": {"angle": np.nan}}, "positive")):
+        with pytest.raises(ProbcalError, match=match):
+            cls(ds, **kwargs)
+    with pytest.raises(ProbcalError, match="unknown option.*windw"):
+        run_online(ds, "ekf", windw=3)
