@@ -40,6 +40,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -452,6 +453,40 @@ def _quiet_local_cluster(LocalCluster, n_workers: int):
         signal.signal(signal.SIGINT, old)
 
 
+#: seconds to reach a Dask scheduler (its handshake included)
+CONNECT_SECONDS = 20.0
+
+
+def _connect(Client, scheduler: str):
+    """A Client of ``scheduler``, or a one-line ProbcalError within
+    :data:`CONNECT_SECONDS` (+5 s): ``Client(timeout=...)`` bounds the connection but not
+    the handshake, so a server that waits for the client to speak (an HTTP server) hung the
+    run, and one that sends bytes first (SSH) raised a MemoryError from its 'frame
+    length'. The attempt runs in a daemon thread that is left behind if it hangs."""
+    box: dict = {}
+
+    def attempt():
+        try:
+            box["client"] = Client(scheduler, timeout=f"{CONNECT_SECONDS:g}s")
+        except BaseException as e:                   # noqa: BLE001 - reported below
+            box["error"] = e
+
+    thread = threading.Thread(target=attempt, name="probcal-dask-connect", daemon=True)
+    thread.start()
+    thread.join(CONNECT_SECONDS + 5.0)
+    if thread.is_alive():
+        raise ProbcalError(None, f"cannot connect to the Dask scheduler at {scheduler!r}: "
+                                 f"no answer within {CONNECT_SECONDS + 5.0:g} s (is a Dask "
+                                 f"scheduler listening there?)")
+    if "error" in box:
+        e = box["error"]
+        why = "it does not speak Dask's protocol" if isinstance(e, MemoryError) else \
+            _message(e)
+        raise ProbcalError(None, f"cannot connect to the Dask scheduler at {scheduler!r}: "
+                                 f"{why}") from None
+    return box["client"]
+
+
 @contextmanager
 def executor(scheduler: str | None = None, workers: int | None = None):
     """Yield something with ``run(fn, chunks)`` yielding ``(chunk index, rows or
@@ -469,11 +504,7 @@ def executor(scheduler: str | None = None, workers: int | None = None):
     cluster = None
     try:
         if scheduler is not None:
-            try:
-                client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError, ValueError) as e:
-                raise ProbcalError(None, f"cannot connect to the Dask scheduler at "
-                                         f"{scheduler!r}: {_message(e)}") from None
+            client = _connect(Client, scheduler)
         else:
             cluster = _quiet_local_cluster(LocalCluster, workers or os.cpu_count() or 1)
             client = Client(cluster)
@@ -582,6 +613,9 @@ def _plain(x):
 
 @contextmanager
 def _locked(out: Path):
+    """Hold the folder's lock (creating the folder); a run that fails with nothing written
+    removes a folder it created (a scheduler it could not reach left one with only .lock)."""
+    created = not out.exists()
     if out.exists() and not out.is_dir():
         raise ProbcalError(out, "exists and is not a folder")
     if out.is_dir() and not (out / SETTINGS).exists() and \
@@ -602,6 +636,15 @@ def _locked(out: Path):
         except OSError:
             raise ProbcalError(out, "another probcal batch is running in this folder") from None
         yield
+    except BaseException:
+        f.close()
+        if created and [p.name for p in out.iterdir()] == [LOCK]:
+            try:
+                (out / LOCK).unlink()
+                out.rmdir()
+            except OSError:
+                pass
+        raise
     finally:
         f.close()
 

@@ -334,8 +334,13 @@ def _reweighted(meas, init: InitialValues, result: Result, kwargs,
         # the same parameters as the solve it starts from: only the noise changes, and an
         # identifiability judged again under other weights could free others (whose start
         # values would not fit: puma560, 1993 profile, deflecting j2 raised a ValueError)
-        result = solve(scale_noise(meas, total), init, hold=~result.identifiability.free,
-                       start_values=result.values, **kwargs)
+        again = solve(scale_noise(meas, total), init, hold=~result.identifiability.free,
+                      start_values=result.values, **kwargs)
+        # held by request there: keep the reasons, and the parameters that absorb a held
+        # one (puma560 j2.d for j3.d lost 'combined', and one seed of 100 made a Monte
+        # Carlo table inconsistent, NEES 866 on 17 dof)
+        _carry_identifiability(again, result, np.zeros(meas.arm.n_params, dtype=bool))
+        result = again
         iterations += result.fit["iterations"]
     if total:
         result.fit["noise_scale"] = {m: float(k) for m, k in sorted(total.items())}

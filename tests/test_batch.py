@@ -398,9 +398,45 @@ def test_a_run_that_cannot_reach_its_scheduler_leaves_no_settings(tmp_path):
     with pytest.raises(ProbcalError, match="cannot connect to the Dask scheduler"):
         batch_calibrate(data, out, progress=False, scheduler="no-port",
                         choices={"joint_sigma": "0.5mrad"})
-    assert not (out / "batch.yaml").exists() and not (out / SUMMARY).exists()
+    assert not out.exists()                           # not even a folder with its .lock
     rep = batch_calibrate(data, out, workers=0, progress=False)
     assert rep.ok == 1
+
+
+def test_a_server_that_is_no_dask_scheduler_is_one_line_in_bounded_time(monkeypatch):
+    """From an outside audit: a server that sends bytes first (SSH) raised a MemoryError
+    inside Dask, reported as 'not enough memory for this run'; one that waits for the
+    client to speak (an HTTP server) hung the run (326 s until killed). Both are now a
+    one-line ProbcalError within CONNECT_SECONDS + 5 s."""
+    import socket
+    import threading
+    import time
+    import probcal.batch as batch
+    monkeypatch.setattr(batch, "CONNECT_SECONDS", 1.0)
+
+    def serve(greeting):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        s.listen(4)
+        held = []
+
+        def loop():
+            while True:
+                c, _ = s.accept()
+                held.append(c)
+                if greeting:
+                    c.sendall(greeting)
+        threading.Thread(target=loop, daemon=True).start()
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    for greeting, match in ((b"SSH-2.0-OpenSSH_9.6\r\n" * 4, "it does not speak Dask's protocol"),
+                            (b"", "no answer within 6 s")):
+        address = serve(greeting)
+        t0 = time.perf_counter()
+        with pytest.raises(ProbcalError, match=f"cannot connect to the Dask scheduler at "
+                                               f"'{address}': {match}"):
+            with batch.executor(address):
+                pass
+        assert time.perf_counter() - t0 < 20
 
 
 def test_batch_calibrate_checks_its_choices_before_running(tmp_path):

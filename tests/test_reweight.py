@@ -1,5 +1,6 @@
 """Fused methods: a method whose stated noise is too small is scaled to its residuals
 (probcal.reweight), consistent ones never; the summary and the report say so."""
+import pandas as pd
 import pytest
 from scipy import stats
 
@@ -176,3 +177,18 @@ def test_reweighting_rounds_keep_the_parameters_of_the_solve_they_start_from():
     assert res.fit["noise_scale"] and res.fit["reweight_rounds"] >= 1
     first = calibrate(ds, deflection=["j2"], reweight=False)
     assert (res.identifiability.free == first.identifiability.free).all()
+
+
+def test_reweighting_keeps_the_parameters_that_absorb_a_held_one():
+    """puma560, open loop and CPA, seed 3: j3.d is held (j2 and j3 0.02 deg off parallel)
+    and j2.d absorbs it. The reweighting rounds hold the first solve's held parameters by
+    request, so their identifiability saw no held column to absorb: j2.d lost 'combined'
+    and got a std of 0.042 mm for an estimate 0.33 mm off the truth (7.7 sigma, NEES 866
+    on 17 dof: one seed of 100 made a Monte Carlo table inconsistent)."""
+    ds = simulate(builtin_arm("puma560"), ["open-loop", "cpa"], "ideal", 3, poses=100)
+    r = calibrate(ds)
+    assert r.fit.get("noise_scale")                    # the rounds ran
+    assert "j2.d" in r.fit["combined"] and "j3.d" in r.fit["held"]
+    p = r.parameters.set_index("name")
+    assert not p.loc["j2.d", "identifiable"] and pd.isna(p.loc["j2.d", "std"])
+    assert "j2.d" not in r.covariance.index

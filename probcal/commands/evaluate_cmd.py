@@ -14,8 +14,9 @@ def register(sub):
                                    "was calibrated over (fit.yaml joint_ranges).")
     p.add_argument("result", help="result folder written by 'probcal calibrate'")
     p.add_argument("dataset", help="dataset folder with poses.csv (the same joints)")
-    p.add_argument("--out", help="CSV of every row's error, in the dataset's units, with "
-                                 "outside_range naming the joints beyond the calibrated "
+    p.add_argument("--out", help="CSV of every row's error (ex, ey, ez: predicted minus "
+                                 "measured, in the tracker frame), in the dataset's units, "
+                                 "with outside_range naming the joints beyond the calibrated "
                                  "ranges (written atomically)")
     p.add_argument("--plot", metavar="PNG",
                    help="figure of the predicted 1-sigma against each actual error and of "
