@@ -997,6 +997,18 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
     out = {}
     for c in ID_COLUMNS[kind]:
         out[c] = _id_column(df[c], c, file, integer=c in ("pose", "trial"))
+    none = np.zeros(len(df), dtype=bool)            # rows without an orientation
+    if quat:
+        blank = df[list(QUAT)].isna().to_numpy()
+        partial = blank.any(axis=1) & ~blank.all(axis=1)
+        if partial.any():
+            raise DatasetError(file, f"{_row(int(np.argmax(partial)))} has some of qw, qx, "
+                                     f"qy, qz but not all (a point marker's row leaves all "
+                                     f"four empty)")
+        none = blank.all(axis=1)
+        if none.any():
+            df = df.copy()
+            df.loc[none, list(QUAT)] = 1.0            # parsed as a valid quaternion, then NaN
     values = _numeric(df, numeric_cols, file)
     q = values[:, :arm.n]  # joint columns come first in canonical order
 
@@ -1035,6 +1047,7 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
             raise DatasetError(file, f"quaternion (qw, qx, qy, qz) has zero norm at "
                                      f"{_row(int(np.argmax(zero)))}")
         values[:, k:k + 4] /= norm[:, None]
+        values[none, k:k + 4] = np.nan
 
     scales = _scales(kind, arm)
     for k, c in enumerate(numeric_cols):
@@ -1045,8 +1058,23 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
                       else pd.Series([kind] * len(df), dtype=str))
     for c in extras:
         out[c] = df[c]
+    if quat and none.any() and kind != "wrenches":
+        _check_orientation_per_marker(out["tracker"], out["marker"], none, file)
     columns = [c for c in _canonical(kind, arm, quat) if c in out] + extras
     return pd.DataFrame({c: out[c] for c in columns}, index=pd.RangeIndex(len(df)))
+
+
+def _check_orientation_per_marker(trackers, markers, none: np.ndarray, file) -> None:
+    """One marker's rows (of one tracker) all have an orientation or none: its frame is a
+    pose or a point in the calibration."""
+    key = pd.Series(list(zip(trackers, markers)))
+    mixed = key[none].isin(set(key[~none]))
+    if mixed.any():
+        i = int(np.flatnonzero(none)[int(np.argmax(mixed.to_numpy()))])
+        tracker, marker = key.iloc[i]
+        raise DatasetError(file, f"marker {marker!r} (tracker {tracker!r}) has no orientation "
+                                 f"at {_row(i)} but has one on other rows: give it on every "
+                                 f"row of that marker or on none")
 
 
 def _file_table(df: pd.DataFrame, kind: str, arm: Arm, file) -> pd.DataFrame:
@@ -1139,7 +1167,20 @@ def check_tables(ds: Dataset) -> None:
             raise DatasetError(where, f"missing columns {', '.join(missing)} (the arm's joints "
                                       f"are {_joint_list(arm)})")
         numeric = [c for c in need if c not in names and c not in ID_COLUMNS[kind]]
+        none = np.zeros(len(table), dtype=bool)
+        if quat and kind != "wrenches" and all(c in table.columns for c in QUAT):
+            blank = table[list(QUAT)].isna().to_numpy()
+            none = blank.all(axis=1)
+            if none.any():
+                _check_orientation_per_marker(table["tracker"].astype(str).to_numpy(),
+                                              table["marker"].astype(str).to_numpy(),
+                                              none, where)
+                numeric = [c for c in numeric if c not in QUAT]
         _, hit = numeric_values(table, numeric)
+        if hit is None and none.any():
+            _, hit = numeric_values(table[~none], list(QUAT))
+            if hit is not None:
+                hit = (int(np.flatnonzero(~none)[hit[0]]), hit[1])
         if hit is not None:
             i, c = hit
             raise DatasetError(where, f"{c} is {str(table[c].iloc[i])!r} at row {i} (table "

@@ -232,7 +232,16 @@ class _Online:
             raise ProbcalError(None, f"{where}: missing columns {', '.join(missing)} (the arm's "
                                      f"joints are {', '.join(arm.joint_names)})")
         numeric = needed[1:]
+        point = np.zeros(len(poses), dtype=bool)     # a point marker's row: no quaternion
+        if quat:
+            point = poses[list(QUAT)].isna().to_numpy().all(axis=1)
         values, hit = numeric_values(poses, numeric)
+        if hit is not None and point.any():
+            filled = poses.copy()
+            filled.loc[point, list(QUAT)] = 1.0
+            values, hit = numeric_values(filled, numeric)
+            values = values.copy()
+            values[point, len(numeric) - 4:] = np.nan
         if hit is not None:
             i, c = hit
             raise ProbcalError(None, f"{where}: {c} of pose "
@@ -245,7 +254,7 @@ class _Online:
                                      f"{limits_text(arm, j, values[i, j], arm.units)}")
         if quat:
             k = numeric.index("qw")
-            zero = np.linalg.norm(values[:, k:k + 4], axis=1) < 1e-12
+            zero = np.linalg.norm(np.nan_to_num(values[:, k:k + 4], nan=1.0), axis=1) < 1e-12
             if zero.any():
                 raise ProbcalError(None, f"{where}: pose "
                                          f"{_plain_text(poses['pose'].iloc[int(np.argmax(zero))])}"
@@ -273,6 +282,17 @@ class _Online:
                                          f"{_plain_text(ids.iloc[int(np.argmax(bad))])}: {c} "
                                          f"reads {_plain_text(names.iloc[int(np.argmax(bad))])}"
                                          f", not a name")
+        if quat and self.ready_:
+            marker = out["marker"].astype(str).to_numpy()
+            is_pose = np.array([self.marker_is_pose_.get(m, not p)
+                                for m, p in zip(marker, point)])
+            wrong = is_pose == point
+            if wrong.any():
+                i = int(np.argmax(wrong))
+                raise ProbcalError(None, f"{where}: pose {_plain_text(ids.iloc[i])}: marker "
+                                         f"{marker[i]!r} {'has no' if point[i] else 'has an'} "
+                                         f"orientation, but {'had one' if point[i] else 'had none'}"
+                                         f" in the warm-up")
         return out
 
     def run(self, poses: pd.DataFrame, chunk: int = 10) -> "_Online":

@@ -83,7 +83,9 @@ def measurements(dataset: Dataset, methods=None, *, axis_sigma_direction=None,
         df = dataset.poses
         has_q = all(c in df.columns for c in QUAT)
         for (tracker, marker), g in df.groupby(["tracker", "marker"], sort=True):
-            R = quat_to_matrix(g[list(QUAT)].to_numpy()) if has_q else None
+            # a point marker's rows leave the quaternion empty (NaN) in a file with some
+            oriented = has_q and bool(np.isfinite(g[list(QUAT)].to_numpy(float)).all())
+            R = quat_to_matrix(g[list(QUAT)].to_numpy()) if oriented else None
             batch = PoseBatch(q=g[names].to_numpy(float), xyz=g[["x", "y", "z"]].to_numpy(float),
                               quat_R=R, position_sigma=sens.poses["position_sigma"],
                               orientation_sigma=sens.poses["orientation_sigma"], joint_sigma=jsig)

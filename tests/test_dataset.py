@@ -756,3 +756,42 @@ def test_a_local_session_is_not_taken_for_a_length_unit_mix_up(tmp_path):
     poses.to_csv(tmp_path / "mm" / "poses.csv", index=False)
     with pytest.raises(DatasetError, match="another length unit than arm.yaml's \\(mm\\)"):
         load(tmp_path / "mm")
+
+
+def test_point_and_oriented_markers_share_one_poses_file(tmp_path):
+    """FORMAT.md's qw, qx, qy, qz are optional; a rigid body tracked with its orientation
+    and loose point markers go in one poses.csv, a point marker's rows leaving all four
+    empty (they were refused: 'an empty or NaN value'). Calibrated, the oriented marker is
+    a pose and the point one a point, and the fit is consistent; some but not all four
+    empty, or one marker with and without, is one line."""
+    from dataclasses import replace as dc_replace
+    from probcal.arms import builtin_arm
+    from probcal.calibration import calibrate
+    from probcal.simulate import simulate
+    ds = simulate(builtin_arm("ur5"), ["open-loop"], "ideal", 4, poses=80, markers=2,
+                  orientation=True)
+    write(ds, tmp_path / "D")
+    poses = pd.read_csv(tmp_path / "D" / "poses.csv")
+    quat = ["qw", "qx", "qy", "qz"]
+    poses.loc[poses["marker"] == "m2", quat] = np.nan
+    poses.to_csv(tmp_path / "D" / "poses.csv", index=False)
+    loaded = load(tmp_path / "D")
+    assert loaded.poses.loc[loaded.poses["marker"] == "m2", "qw"].isna().all()
+    r = calibrate(loaded)
+    names = set(r.parameters["name"])
+    assert "marker.m1.roll" in names and "marker.m2.x" in names
+    assert "marker.m2.roll" not in names
+    assert r.fit["p_value"] > 1e-3
+    r_mem = calibrate(dc_replace(loaded, path=None))      # the same table in memory
+    assert r_mem.fit["chi2"] == pytest.approx(r.fit["chi2"])
+    bad = poses.copy()
+    bad.loc[bad.index[bad["marker"] == "m1"][0], "qx"] = np.nan
+    bad.to_csv(tmp_path / "D" / "poses.csv", index=False)
+    with pytest.raises(DatasetError, match="has some of qw, qx, qy, qz but not all"):
+        load(tmp_path / "D")
+    bad = poses.copy()
+    bad.loc[bad.index[bad["marker"] == "m1"][3], quat] = np.nan
+    bad.to_csv(tmp_path / "D" / "poses.csv", index=False)
+    with pytest.raises(DatasetError, match="marker 'm1' .* has no orientation at data row "
+                                           "7 but has one on other rows"):
+        load(tmp_path / "D")

@@ -297,3 +297,29 @@ def test_chunks_and_options_the_stream_cannot_use_are_one_line(stream):
             cls(ds, **kwargs)
     with pytest.raises(ProbcalError, match="unknown option.*windw"):
         run_online(ds, "ekf", windw=3)
+
+
+def test_a_stream_of_an_oriented_and_a_point_marker():
+    """A point marker's rows leave the quaternion empty (NaN), as in a poses.csv
+    (docs/format.md): ISAM2 ends at the batch answer; a chunk in which the oriented
+    marker lost its orientation is refused."""
+    from probcal.online import ISAM2Calibrator
+    ds = simulate(builtin_arm("ur5"), ["open-loop"], "ideal", 4, poses=80, markers=2,
+                  orientation=True)
+    poses = ds.poses.copy()
+    quat = ["qw", "qx", "qy", "qz"]
+    poses.loc[poses["marker"] == "m2", quat] = np.nan
+    from dataclasses import replace
+    ds = replace(ds, poses=poses)
+    batch = calibrate(ds)
+    assert "marker.m2.roll" not in set(batch.parameters["name"])
+    online = run_online(ds, "isam2", chunk=10)
+    assert _compare(online, batch)[0] < 1e-3
+    est = ISAM2Calibrator(ds)
+    cs = chunks(poses, 10)
+    for c in cs[:4]:
+        est.update(c)
+    bad = cs[4].copy()
+    bad.loc[bad["marker"] == "m1", quat] = np.nan
+    with pytest.raises(ProbcalError, match="marker 'm1' has no orientation, but had one"):
+        est.update(bad)
