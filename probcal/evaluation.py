@@ -167,6 +167,10 @@ class Evaluation:
         return lines
 
 
+#: median |error| / predicted sigma beyond which the held-out poses are of another setup
+FAR_BEYOND_SIGMA = 20.0
+
+
 def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
              without_deflection: bool = False) -> Evaluation:
     """Errors of the result folder ``result_path`` on ``dataset`` (a loaded
@@ -257,4 +261,11 @@ def evaluate(result_path, dataset, uncertainty: str = "scaled", *,
     out.errors["mahalanobis2"] = table["mahalanobis2"].to_numpy()
     out.coverage = prediction.coverage(table)
     out.uncertainty, out.variance_factor = uncertainty, s0
+    ratio = float(np.median(out.errors["position_error"] / out.errors["sigma"]))
+    if uncertainty != "stated" and ratio > FAR_BEYOND_SIGMA:
+        out.notes.append(f"the errors are {ratio:.3g} times their predicted sigma (median): "
+                         f"not the arm's uncertainty but another setup. Was the tracker "
+                         f"moved since the calibration (another session or seed)? Its frame "
+                         f"must then be registered again on these poses: calibrate them with "
+                         f"--model frames and the result's arm.yaml as the nominal")
     return out

@@ -56,7 +56,9 @@ def summary_text(result: Result, units: Units | None = None) -> str:
     lines = [f"probcal calibrate: {' + '.join(result.methods)}"
              f"{' (robust ' + fit['robust'] + ')' if fit.get('robust') else ''}"]
     width = max(len(m) for m in result.methods) if result.methods else 8
-    rms = "robust whitened RMS before" if fit.get("robust") else "whitened RMS before"
+    # per method sqrt(chi2 / its redundancy): its s0, 1 for noise as stated (not the RMS of
+    # its whitened residuals, which divides by rows and reads below 1 for a small method)
+    rms = "robust sqrt(chi2/dof) before" if fit.get("robust") else "sqrt(chi2/dof) before"
     w = len(rms)
     lines.append(f"  {'method':<{width}}  {'residual rows':>13}  {rms:>{w}}  {'after':>7}")
     for m in result.methods:

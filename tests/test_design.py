@@ -303,3 +303,20 @@ def test_a_plan_file_is_read_strictly(tmp_path):
     f = tmp_path / "ok.csv"
     f.write_text("j5,j4,j3,j2,j1\n5,4,3,2,1\n")                 # any order, pose optional
     np.testing.assert_allclose(read_configurations(f, arm), np.radians([[1, 2, 3, 4, 5]]))
+
+
+def test_a_marker_on_the_last_axes_observes_no_wrist_turn():
+    """A marker at puma560's wrist centre (--marker 0,0,0) does not move when j4, j5 or
+    j6 turn: those columns are round-off (1e-12 against 2e4), which scaled to unit length
+    passed as identifiable (17 DH parameters), and the design optimised noise (its O2
+    below the random median). They are unobserved now, and the design beats random."""
+    from probcal.analysis.observability import pose_jacobians
+    from probcal.arms import builtin_arm
+    arm = builtin_arm("puma560")
+    rng = np.random.default_rng(1)
+    q = np.column_stack([rng.uniform(lo, hi, 300) for lo, hi in (j.limits for j in arm.joints)])
+    J = pose_jacobians(arm, q, np.zeros(3))
+    for name in ("j5.theta_offset", "j6.theta_offset", "j6.alpha"):
+        assert name not in J.names
+    full = np.abs(J.blocks).max(axis=(0, 1))              # every kept column observed
+    assert full.min() > 1e-6 * full.max(), dict(zip(J.names, full))

@@ -268,3 +268,21 @@ def test_the_library_prediction_uses_the_fits_joint_sigma_as_evaluate_does(folde
     stated = pr.predict_positions(model, held.poses, sensors=held.sensors,
                                   variance_factor=model.variance_factor, fit_joint_sigma=False)
     assert (stated["sigma"] < table["sigma"]).all()    # the stated joint sigma is smaller
+
+
+def test_held_out_poses_of_another_setup_get_a_note(tmp_path, capsys):
+    """Poses of another seed (the tracker elsewhere) printed RMSE 1104 mm, 0 % within
+    3 sigma and nothing more; a note now says the errors are thousands of sigmas, not
+    the arm's uncertainty, and how to register the tracker again. Poses of the same
+    setup get no such note."""
+    for seed, out in ((1, "A"), (2, "B")):
+        assert main(["simulate", "--arm", "sarcos5", "--methods", "open-loop", "--poses",
+                     "60", "--seed", str(seed), "--holdout", "30",
+                     "--out", str(tmp_path / out)]) == 0
+    assert main(["calibrate", str(tmp_path / "A"), "--out", str(tmp_path / "R"),
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "R"), str(tmp_path / "B")]) == 0
+    assert "times their predicted sigma" in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "R"), str(tmp_path / "A-holdout")]) == 0
+    assert "times their predicted sigma" not in capsys.readouterr().out

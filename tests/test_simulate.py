@@ -649,3 +649,35 @@ def test_cli_measures_a_design_plan_of_configurations(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and why in err, err
     assert not (tmp_path / "F").exists()
+
+
+def test_simulate_an_exact_truth_beside_your_own_nominal(tmp_path, capsys):
+    """A known-truth experiment with a truth the user chose: --arm is simulated exactly
+    (no manufacturing errors drawn on top: they turned an edited a = 1.2 mm into 0.98 mm
+    and d = 0 into 0.73 mm) and --nominal is written as the dataset's arm.yaml, the
+    held-out dataset's too; the calibration then finds --arm. Another arm is refused."""
+    from probcal.dataset import load_arm, write_yaml_atomic
+    nominal = builtin_arm("sarcos5")
+    kinds = np.array(nominal.param_kinds)
+    truth = nominal.with_params(nominal.params + np.where(kinds == "length", 0.002,
+                                                          np.radians(0.2)))
+    write_yaml_atomic(tmp_path / "true.yaml", truth.to_dict(truth.units))
+    write_yaml_atomic(tmp_path / "nominal.yaml", nominal.to_dict(nominal.units))
+    assert main(["simulate", "--arm", str(tmp_path / "true.yaml"), "--nominal",
+                 str(tmp_path / "nominal.yaml"), "--methods", "open-loop", "--poses", "100",
+                 "--holdout", "20", "--seed", "2", "--out", str(tmp_path / "D")]) == 0
+    assert np.array_equal(load_arm(tmp_path / "D" / "truth" / "arm.yaml").params, truth.params)
+    for folder in ("D", "D-holdout"):
+        assert np.allclose(load(tmp_path / folder).arm.params, nominal.params, atol=1e-12)
+    from probcal.calibration import calibrate
+    r = calibrate(load(tmp_path / "D"))
+    p = r.parameters.set_index("name")
+    est = p[p["identifiable"].astype(bool) & p.index.isin(truth.param_names)]
+    true = dict(zip(truth.param_names, truth.params))
+    z = (est["estimate"] - est.index.map(true)) / est["std"]
+    assert np.abs(z).max() < 4.5, z
+    capsys.readouterr()
+    assert main(["simulate", "--arm", str(tmp_path / "true.yaml"), "--nominal", "puma560",
+                 "--out", str(tmp_path / "X")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--nominal is not a model of --arm" in err and "\n" not in err

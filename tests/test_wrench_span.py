@@ -108,7 +108,7 @@ def test_span_residual_jacobians_against_central_differences():
 
 def test_jmm_dof_counts_the_trials_own_latent_wrench():
     """5 DOF: each trial has n + 6 rows and n latent dims of its own; the per-method dof
-    (what the summary's whitened RMS and the fused reweighting divide by) says so (JMM
+    (what the summary's sqrt(chi2/dof) and the fused reweighting divide by) says so (JMM
     alone: the fit's dof, its parameters off too), and on ideal data chi2 / dof is about 1
     for JMM."""
     from probcal.calibration import calibrate

@@ -47,6 +47,8 @@ from probcal.simulate.truth import last_axis
 
 INDICES = ("O1", "O2", "O3", "O4", "O5")
 IDENTIFIABILITY_POSES = 200     # poses used to find the identifiable parameters
+#: a DH column this small relative to the largest column is round-off, not observed
+UNOBSERVED = 1e-13
 
 
 @dataclass
@@ -138,6 +140,11 @@ def pose_jacobians(arm: Arm, q, marker2last=None, base2tracker=None,
         # generic configurations: a few hundred settle which parameters are identifiable
         rows = min(N, IDENTIFIABILITY_POSES) * k
         free = find_identifiable(nuisance[:rows], J_par[:rows], tol=tol).free
+        # a DH column of round-off only (a marker on the last joints' axes: 1e-12 against
+        # 2e4) passes that test once scaled to unit length: it observes nothing
+        norms = np.linalg.norm(J_par[:rows], axis=0)
+        free &= norms > UNOBSERVED * max(norms.max(initial=0.0),
+                                         np.linalg.norm(nuisance[:rows], axis=0).max(initial=0.0))
     free = np.asarray(free, dtype=bool)
     if free.shape != (arm.n_params,):
         raise ValueError(f"free must be ({arm.n_params},) for arm {arm.name!r}, got {free.shape}")

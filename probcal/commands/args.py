@@ -62,8 +62,14 @@ def plan(args, arm):
     if args.poses is not None:
         raise ProbcalError(None, "--poses and --configurations: give one (the plan's rows "
                                  "are the poses)")
-    return planned_configurations(arm, read_configurations(args.configurations, arm),
-                                  file=args.configurations)
+    q = planned_configurations(arm, read_configurations(args.configurations, arm),
+                               file=args.configurations)
+    from probcal.design import unit_hint
+    hint = unit_hint(q, arm, args.configurations)
+    if hint:
+        import sys
+        print(f"note: {hint}", file=sys.stderr)
+    return q
 
 
 def check_outputs(out, plot, inputs=()) -> None:

@@ -285,9 +285,11 @@ def run_to_urdf(args) -> int:
         print(f"  {j.name:<20} {np.linalg.norm(d[:3, 3]) / L:>7.4g} {lu:<2} "
               f"{np.linalg.norm(so3_log(d[:3, :3])) / A:>7.4g} {units.angle}")
     gauge = cal.base2dh @ invert_transform(chain.base2dh)
-    print(f"the chain's mounting on {base} (a tracker cannot see it; chosen nearest the "
-          f"nominal): moved {np.linalg.norm(gauge[:3, 3]) / L:.4g} {lu}, turned "
-          f"{np.linalg.norm(so3_log(gauge[:3, :3])) / A:.4g} {units.angle}")
+    print(f"DH frame 0 on {base}: {np.linalg.norm(gauge[:3, 3]) / L:.4g} {lu} and "
+          f"{np.linalg.norm(so3_log(gauge[:3, :3])) / A:.4g} {units.angle} from where "
+          f"from-urdf put it (how the chain sits on {base}, which no tracker sees: chosen "
+          f"to keep every link nearest its URDF pose; the tracker frame takes it, no "
+          f"origin in the file moves by it)")
     if np.linalg.norm(so3_log(gauge[:3, :3])) > np.radians(5):
         first = next((j.name for j in chain.moving_joints if j.type != "prismatic"), None)
         print(f"note: a large turn of the mounting is the tracker frame and the first "

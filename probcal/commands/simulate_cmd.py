@@ -19,10 +19,14 @@ profiles:
               per joint (explicit --jmm-torque / --jmm-repeats win)
   sarcos1993-literal
               sarcos1993 with the RVDTs' 2 % linearity read literally (uncalibrated)
-  modern      laser tracker (15 um + 6 um/m), 400,000-count encoders, modern F/T sensor
+  modern      laser tracker (15 um + 6 um/m, half of it a smooth systematic distortion),
+              400,000-count encoders (with a once-per-turn eccentricity), modern F/T
+              sensor; sensors.yaml states the random parts only, so a fit of many poses
+              can read inconsistent with it (the systematic part is model error)
 
 Every profile perturbs the nominal arm by manufacturing errors (lengths 0.5 mm, alpha and
-beta 0.1 deg, theta offsets 0.2 deg) to make the true arm (truth/arm.yaml).
+beta 0.1 deg, theta offsets 0.2 deg) to make the true arm (truth/arm.yaml); with
+--nominal, --arm is the true arm as given and --nominal the dataset's arm.yaml.
 
 example:
   probcal simulate --arm sarcos5 --methods open-loop,cpa,jmm --profile ideal --seed 3 --out D
@@ -83,6 +87,10 @@ def register(subparsers) -> None:
                    help="units of the written files, e.g. mm,deg (default: the arm's)")
     o.add_argument("--no-nominal-frames", action="store_true",
                    help="write no frame guesses in frames.yaml (default: rough guesses)")
+    o.add_argument("--nominal", metavar="arm.yaml", default=None,
+                   help="a known-truth experiment with your own nominal: simulate --arm "
+                        "exactly (no manufacturing errors drawn: truth/arm.yaml is --arm) "
+                        "and write this arm (the same joints) as the dataset's arm.yaml")
     p.set_defaults(func=run)
 
 
@@ -130,6 +138,14 @@ def run(args) -> int:
                   nominal_frames="none" if args.no_nominal_frames else "rough", **given)
     if args.tool_deflection:
         kwargs["tool_deflection"] = tuple(_tool_deflection(t) for t in args.tool_deflection)
+    nominal = None
+    if args.nominal is not None:
+        from probcal.model.arm import joints_differ
+        nominal = resolve_arm(args.nominal)
+        differ = joints_differ(arm, nominal)
+        if differ:
+            raise ProbcalError(args.nominal, f"--nominal is not a model of --arm: {differ}")
+        kwargs.update(length_sigma=0.0, angle_sigma=0.0, offset_sigma=0.0)
     if args.holdout_out is not None and args.holdout is None:
         raise ProbcalError(None, "--holdout-out needs --holdout N")
     from probcal.simulate import parse_methods
@@ -164,6 +180,10 @@ def run(args) -> int:
                                         args.holdout, **kwargs)
     except ProbcalError as e:
         raise _with_option_names(e) from None
+    if nominal is not None:                  # the truth is --arm; the nominal the user's
+        from dataclasses import replace
+        ds = replace(ds, arm=nominal.with_units(ds.arm.units))
+        held = None if held is None else replace(held, arm=ds.arm)
     if held is not None:
         held_out = Path(args.holdout_out or f"{str(args.out).rstrip('/')}-holdout")
         if held_out.resolve() == Path(args.out).resolve():
