@@ -380,3 +380,40 @@ def test_the_expected_gap_counts_the_parameters_estimated_in_combination(tmp_pat
     (expected, expected0), mc = _expected_against_monte_carlo(tmp_path / "R", 100)
     assert mc[0] == pytest.approx(expected, rel=0.12)
     assert mc[1] == pytest.approx(expected0, rel=0.12)
+
+
+def _turned(arm, k):
+    """``arm`` with frame k's x axis turned half a turn (joint k's theta_offset + pi, its a
+    and alpha negated, joint k+1's theta_offset - pi): the same kinematics."""
+    p = dict(zip(arm.param_names, arm.params))
+    j, n = arm.joints[k - 1].name, arm.joints[k].name
+    p[f"{j}.theta_offset"] += np.pi
+    p[f"{j}.a"], p[f"{j}.alpha"] = -p[f"{j}.a"], -p[f"{j}.alpha"]
+    p[f"{n}.theta_offset"] -= np.pi
+    return arm.with_params(np.array([p[x] for x in arm.param_names]))
+
+
+def test_another_dh_convention_of_the_same_arm_is_compared_in_a_s(results, tmp_path, capsys):
+    """From an outside audit: B in a convention with frame 3's x turned half a turn (the
+    same arm, every posture equal) read chi-square 1.4e10 on 14 dof, 'differ', largest z
+    -58362, with no note. B is now mapped exactly into A's convention (values and
+    covariance) with a note; the test is the unturned one's. The same folder twice is
+    refused in the several-results mode and noted in the two-results one."""
+    from probcal.dataset import load_arm, write_yaml_atomic
+    from probcal.model import kinematics as kin
+    truth = load_arm(results["root"] / "DA" / "truth" / "arm.yaml")
+    turned = _turned(truth, 3)
+    q = np.random.default_rng(0).uniform(-1, 1, (20, truth.n))
+    assert np.allclose(kin.forward(turned, q), kin.forward(truth, q), atol=1e-12)
+    write_yaml_atomic(tmp_path / "turned.yaml", turned.to_dict(truth.units))
+    plain = compare_results(results["A"], results["root"] / "DA" / "truth" / "arm.yaml")
+    c = compare_results(results["A"], tmp_path / "turned.yaml")
+    assert c.test["chi2"] == pytest.approx(plain.test["chi2"], rel=1e-9)
+    assert c.test["p_value"] > 0.001
+    assert any("x axis of j3 (frame 3) half a turn" in n for n in c.notes)
+    assert not any("half a turn" in n for n in plain.notes)
+    assert main(["compare", str(results["A"]), str(results["B"]), str(results["A"])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is given twice" in err and "\n" not in err
+    same = compare_results(results["A"], results["A"])
+    assert same.notes[0].startswith("A and B are the same result")

@@ -35,7 +35,7 @@ Angles: differences are wrapped to (-pi, pi]. SI inside; tables in A's units on 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -341,6 +341,52 @@ class Comparison:
                 f"A {s0[0]}, B {s0[1]})")
 
 
+def _in_conventions_of(A: _Side, B: _Side) -> tuple[_Side, list]:
+    """``B`` with the x axis of its frames 1..n-1 turned half a turn where A has it the
+    other way, and the (joint, frame) pairs turned. Turning x_j is an exact equivalence
+    (``A_j Rz(pi)``, ``Rz(-pi) A_j+1``: theta_j + pi, a_j, alpha_j (beta_j) negated,
+    theta_j+1 - pi; frames 0 and n and every posture unchanged), so values and
+    covariances map exactly. Link j is turned when that brings its theta_offset more than
+    a quarter turn nearer A's and takes neither its a nor its alpha (beta) farther."""
+    arm = B.arm
+    values = B.values.copy()
+    sign = pd.Series(1.0, index=values.index)
+    turned = []
+    for k in range(arm.n - 1):
+        joint, nxt = arm.joints[k], arm.joints[k + 1]
+        th = f"{joint.name}.theta_offset"
+        if th not in values.index or th not in A.values.index:
+            continue
+        near = abs(wrap_angle(values[th] - A.values[th]))
+        if not abs(wrap_angle(values[th] + np.pi - A.values[th])) < near - np.pi / 2:
+            continue
+        negated = [f"{joint.name}.{f}" for f in ("a", "alpha", "beta")
+                   if f"{joint.name}.{f}" in values.index and f"{joint.name}.{f}" in A.values]
+        if any(abs(wrap_angle(-values[n] - A.values[n])) > abs(wrap_angle(values[n] - A.values[n]))
+               + 1e-12 for n in negated):
+            continue
+        values[th] = float(wrap_angle(values[th] + np.pi))
+        values[negated] = -values[negated]
+        sign[negated] *= -1.0
+        values[f"{nxt.name}.theta_offset"] = float(wrap_angle(values[f"{nxt.name}.theta_offset"]
+                                                              - np.pi))
+        turned.append((joint.name, k + 1))
+    if not turned:
+        return B, []
+
+    def mapped(cov):
+        if cov is None:
+            return None
+        s = sign.reindex(cov.index).fillna(1.0).to_numpy()
+        return pd.DataFrame(cov.to_numpy() * np.outer(s, s), index=cov.index,
+                            columns=cov.columns)
+    params = np.array([values.get(n, v) for n, v in zip(arm.param_names, arm.params)])
+    side = replace(B, arm=arm.with_params(params), values=values,
+                   covariance=mapped(B.covariance),
+                   position_covariance=mapped(B.position_covariance))
+    return side, turned
+
+
 def _rows(a: _Side, b: _Side) -> tuple[pd.DataFrame, list]:
     notes = []
     rows = []
@@ -539,8 +585,12 @@ def compare_results(a, b, *, uncertainty: str = "scaled", postures=None,
     a dataset folder (its poses.csv) or a configurations CSV (``probcal design``'s) to
     compare the last DH frame at, else ``samples`` random postures (``seed``)."""
     _check_uncertainty(uncertainty)
-    return _compare(_read_side(a, uncertainty), _read_side(b, uncertainty), uncertainty,
-                    postures, samples, seed)
+    out = _compare(_read_side(a, uncertainty), _read_side(b, uncertainty), uncertainty,
+                   postures, samples, seed)
+    if Path(a).resolve() == Path(b).resolve():
+        out.notes.insert(0, "A and B are the same result: it agrees with itself; compare "
+                            "two calibrations")
+    return out
 
 
 def _check_uncertainty(uncertainty: str) -> None:
@@ -562,7 +612,13 @@ def _compare(A: _Side, B: _Side, uncertainty: str, postures, samples: int,
                                                     f"{', '.join(jb.fields)}, in {A.path} "
                                                     f"{', '.join(ja.fields)} (DH against "
                                                     f"Hayati): not comparable")
+    B, turned = _in_conventions_of(A, B)
     table, notes = _rows(A, B)
+    if turned:
+        notes.insert(0, f"B writes the x axis of {', '.join(f'{n} (frame {k})' for n, k in turned)} "
+                        f"half a turn from A's: the same arm in another DH convention "
+                        f"(theta_offset +180 deg, a and alpha negated, the next theta_offset "
+                        f"-180 deg); B is compared in A's convention")
     one_held = [n for n in table["name"] if {A.status[n], B.status[n]} == {"held", "estimated"}]
     if one_held and (table["status"] == "compared").any():
         notes.append(f"the two models differ: {', '.join(one_held)} held in one, estimated "
@@ -716,6 +772,12 @@ def compare_many(paths, *, uncertainty: str = "scaled", postures=None,
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise ArgumentError(None, f"compare needs at least two results, got {len(paths)}")
+    seen = {}
+    for p in paths:
+        if p.resolve() in seen:
+            raise ArgumentError(None, f"{p} is given twice (as {seen[p.resolve()]} too): "
+                                      f"each result once")
+        seen[p.resolve()] = p
     _check_uncertainty(uncertainty)
     sides = [_read_side(p, uncertainty) for p in paths]       # each folder read once
     rows, units, exact, notes = [], None, [False] * len(paths), []
@@ -726,6 +788,8 @@ def compare_many(paths, *, uncertainty: str = "scaled", postures=None,
             exact[i], exact[j] = c.exact
             notes.extend(n for n in c.notes if n.startswith("every revolute reading")
                          and n not in notes)
+            notes.extend(f"{paths[j]} against {paths[i]}: {n}" for n in c.notes
+                         if n.startswith("B writes the x axis"))
             t, pos = c.test, c.positions
             rows.append({"a": str(paths[i]), "b": str(paths[j]),
                          "parameters": t["parameters"], "dof": t["dof"], "chi2": t["chi2"],
