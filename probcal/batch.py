@@ -613,9 +613,11 @@ def _plain(x):
 
 @contextmanager
 def _locked(out: Path):
-    """Hold the folder's lock (creating the folder); a run that fails with nothing written
-    removes a folder it created (a scheduler it could not reach left one with only .lock)."""
+    """Hold the folder's lock (creating the folder); a run that holds the lock and fails
+    with nothing written removes a folder it created (a scheduler it could not reach left
+    one with only .lock); a run that did not get the lock touches nothing."""
     created = not out.exists()
+    locked = False
     if out.exists() and not out.is_dir():
         raise ProbcalError(out, "exists and is not a folder")
     if out.is_dir() and not (out / SETTINGS).exists() and \
@@ -635,10 +637,11 @@ def _locked(out: Path):
             pass
         except OSError:
             raise ProbcalError(out, "another probcal batch is running in this folder") from None
+        locked = True
         yield
     except BaseException:
         f.close()
-        if created and [p.name for p in out.iterdir()] == [LOCK]:
+        if locked and created and [p.name for p in out.iterdir()] == [LOCK]:
             try:
                 (out / LOCK).unlink()
                 out.rmdir()

@@ -1059,22 +1059,38 @@ def _read_table(file: Path, kind: str, arm: Arm) -> pd.DataFrame:
     for c in extras:
         out[c] = df[c]
     if quat and none.any() and kind != "wrenches":
-        _check_orientation_per_marker(out["tracker"], out["marker"], none, file)
+        _check_orientation_per_marker(out["marker"], none, file)
     columns = [c for c in _canonical(kind, arm, quat) if c in out] + extras
     return pd.DataFrame({c: out[c] for c in columns}, index=pd.RangeIndex(len(df)))
 
 
-def _check_orientation_per_marker(trackers, markers, none: np.ndarray, file) -> None:
-    """One marker's rows (of one tracker) all have an orientation or none: its frame is a
-    pose or a point in the calibration."""
-    key = pd.Series(list(zip(trackers, markers)))
+def _check_orientation_per_marker(markers, none: np.ndarray, file) -> None:
+    """One marker's rows all have an orientation or none (whichever tracker saw them):
+    its frame is one pose or one point in the calibration."""
+    key = pd.Series(np.asarray(markers, dtype=str))
     mixed = key[none].isin(set(key[~none]))
     if mixed.any():
         i = int(np.flatnonzero(none)[int(np.argmax(mixed.to_numpy()))])
-        tracker, marker = key.iloc[i]
-        raise DatasetError(file, f"marker {marker!r} (tracker {tracker!r}) has no orientation "
-                                 f"at {_row(i)} but has one on other rows: give it on every "
-                                 f"row of that marker or on none")
+        raise DatasetError(file, f"marker {key.iloc[i]!r} has no orientation at {_row(i)} but "
+                                 f"has one on other rows: give it on every row of that "
+                                 f"marker or on none")
+
+
+def _first_not_finite(table: pd.DataFrame, numeric: list, kind: str, where):
+    """(row, column) of the first value of ``numeric`` in ``table`` that is not a finite
+    number, or None; a point marker's rows may leave the quaternion empty (NaN, checked
+    per marker)."""
+    none = np.zeros(len(table), dtype=bool)
+    if kind != "wrenches" and all(c in table.columns for c in QUAT):
+        none = table[list(QUAT)].isna().to_numpy().all(axis=1)
+        if none.any():
+            _check_orientation_per_marker(table["marker"].to_numpy(), none, where)
+    _, hit = numeric_values(table, [c for c in numeric if not (none.any() and c in QUAT)])
+    if hit is None and none.any() and any(c in QUAT for c in numeric):
+        _, hit = numeric_values(table[~none], [c for c in numeric if c in QUAT])
+        if hit is not None:
+            hit = (int(np.flatnonzero(~none)[hit[0]]), hit[1])
+    return hit
 
 
 def _file_table(df: pd.DataFrame, kind: str, arm: Arm, file) -> pd.DataFrame:
@@ -1093,7 +1109,8 @@ def _file_table(df: pd.DataFrame, kind: str, arm: Arm, file) -> pd.DataFrame:
                 out[c] = kind
     for c, s in _scales(kind, arm).items():
         out[c] = out[c].to_numpy(dtype=float) / s
-    _, hit = numeric_values(out, [c for c in required if c not in ID_COLUMNS[kind]])
+    hit = _first_not_finite(out, [c for c in required if c not in ID_COLUMNS[kind]], kind,
+                            file)
     if hit is not None:
         raise DatasetError(file, f"cannot write: {hit[1]} is not a finite number at row "
                                  f"{hit[0]} (load would refuse the file)")
@@ -1167,20 +1184,7 @@ def check_tables(ds: Dataset) -> None:
             raise DatasetError(where, f"missing columns {', '.join(missing)} (the arm's joints "
                                       f"are {_joint_list(arm)})")
         numeric = [c for c in need if c not in names and c not in ID_COLUMNS[kind]]
-        none = np.zeros(len(table), dtype=bool)
-        if quat and kind != "wrenches" and all(c in table.columns for c in QUAT):
-            blank = table[list(QUAT)].isna().to_numpy()
-            none = blank.all(axis=1)
-            if none.any():
-                _check_orientation_per_marker(table["tracker"].astype(str).to_numpy(),
-                                              table["marker"].astype(str).to_numpy(),
-                                              none, where)
-                numeric = [c for c in numeric if c not in QUAT]
-        _, hit = numeric_values(table, numeric)
-        if hit is None and none.any():
-            _, hit = numeric_values(table[~none], list(QUAT))
-            if hit is not None:
-                hit = (int(np.flatnonzero(~none)[hit[0]]), hit[1])
+        hit = _first_not_finite(table, numeric, kind, where)
         if hit is not None:
             i, c = hit
             raise DatasetError(where, f"{c} is {str(table[c].iloc[i])!r} at row {i} (table "

@@ -68,8 +68,8 @@ from probcal.errors import ProbcalError
 from probcal.factors.pose_tracker import make_pose_factor, pose_residuals
 from probcal.graph import build
 from probcal.problem import initial_values, measurements
-from probcal.solve import (POSE_FIELDS, STILL_SIGMAS, identify, pose_param_jacobian,
-                           still_joints)
+from probcal.solve import (POSE_FIELDS, STILL_CAP, STILL_SIGMAS, identify,
+                           pose_param_jacobian, still_joints)
 from probcal.spatial import matrix_to_rpy
 
 DEG = np.pi / 180.0
@@ -204,7 +204,7 @@ class _Online:
         for j in np.flatnonzero(self.still_):
             name = arm.joint_names[j]
             moved = np.abs(poses[name].to_numpy(float) - self._still_at[j]) > \
-                STILL_SIGMAS * self._still_sigma[j]
+                min(STILL_SIGMAS * self._still_sigma[j], STILL_CAP)
             if moved.any():
                 raise ProbcalError(None, f"chunk {self.chunks_ + 1}: joint {name} moves, but "
                                          f"it did not in the warm-up, so the parameters only "

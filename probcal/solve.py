@@ -119,17 +119,21 @@ def _reading_unit_hint(meas: Measurements) -> str:
 #: a joint whose open-loop readings all lie within this many reading sigmas of each other
 #: did not move: its reading noise is no excitation
 STILL_SIGMAS = 10.0
+#: ... and within this (rad or m) whatever the sigma: a large trial sigma (--joint-sigma
+#: auto tries up to 5 mrad) must not call a joint that moved 2.9 deg still
+STILL_CAP = 1e-3
 
 
 def still_joints(meas: Measurements) -> np.ndarray:
     """(n,) bool: the joints whose open-loop readings all lie within :data:`STILL_SIGMAS`
-    reading sigmas of each other (did not move; all False without poses)."""
+    reading sigmas (and :data:`STILL_CAP`) of each other (did not move; all False without
+    poses)."""
     batches = [b for _, _, b, _ in meas.pose_batches]
     if not batches:
         return np.zeros(meas.arm.n, dtype=bool)
     Q = np.concatenate([b.q for b in batches])
     sigma = np.max([b.joint_sigma for b in batches], axis=0)
-    return np.ptp(Q, axis=0) <= STILL_SIGMAS * sigma
+    return np.ptp(Q, axis=0) <= np.minimum(STILL_SIGMAS * sigma, STILL_CAP)
 
 
 def _still_joints_still(meas: Measurements) -> Measurements:

@@ -687,3 +687,26 @@ def test_a_fit_stopped_at_the_iteration_limit_is_flagged_in_the_summary(tmp_path
                          simulate_options={"poses": 20})
     assert read_summary(tmp_path / "MC")["iteration_limit"].tolist() == [True]
     assert rep.at_limit == ["0"]
+
+
+def test_a_run_that_loses_the_lock_race_leaves_the_winners_folder(tmp_path, monkeypatch):
+    """Two runs on one new --out: the one that did not get the lock must not remove the
+    folder (with its .lock) of the one that did (an outside review found the cleanup of
+    a failed start did)."""
+    import fcntl
+    import pathlib
+    import probcal.batch as batch
+    out, held = tmp_path / "run", {}
+    mkdir = pathlib.Path.mkdir
+
+    def racing_mkdir(self, *args, **kwargs):
+        mkdir(self, *args, **kwargs)
+        if self == out and "f" not in held:         # the other run takes the lock first
+            held["f"] = open(out / batch.LOCK, "a+")
+            fcntl.flock(held["f"].fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    monkeypatch.setattr(pathlib.Path, "mkdir", racing_mkdir)
+    with pytest.raises(ProbcalError, match="another probcal batch is running"):
+        with batch._locked(out):
+            pass
+    assert (out / batch.LOCK).exists()
+    held["f"].close()

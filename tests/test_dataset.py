@@ -784,6 +784,11 @@ def test_point_and_oriented_markers_share_one_poses_file(tmp_path):
     assert r.fit["p_value"] > 1e-3
     r_mem = calibrate(dc_replace(loaded, path=None))      # the same table in memory
     assert r_mem.fit["chi2"] == pytest.approx(r.fit["chi2"])
+    write(loaded, tmp_path / "again")                      # and written back (it refused)
+    again = load(tmp_path / "again")
+    assert again.poses.loc[again.poses["marker"] == "m2", "qw"].isna().all()
+    assert np.allclose(again.poses.loc[again.poses["marker"] == "m1", quat],
+                       loaded.poses.loc[loaded.poses["marker"] == "m1", quat])
     bad = poses.copy()
     bad.loc[bad.index[bad["marker"] == "m1"][0], "qx"] = np.nan
     bad.to_csv(tmp_path / "D" / "poses.csv", index=False)
@@ -792,6 +797,6 @@ def test_point_and_oriented_markers_share_one_poses_file(tmp_path):
     bad = poses.copy()
     bad.loc[bad.index[bad["marker"] == "m1"][3], quat] = np.nan
     bad.to_csv(tmp_path / "D" / "poses.csv", index=False)
-    with pytest.raises(DatasetError, match="marker 'm1' .* has no orientation at data row "
+    with pytest.raises(DatasetError, match="marker .m1. has no orientation at data row "
                                            "7 but has one on other rows"):
         load(tmp_path / "D")

@@ -681,3 +681,19 @@ def test_simulate_an_exact_truth_beside_your_own_nominal(tmp_path, capsys):
                  "--out", str(tmp_path / "X")]) == 2
     err = capsys.readouterr().err.strip()
     assert "--nominal is not a model of --arm" in err and "\n" not in err
+
+
+def test_a_nominal_whose_limits_do_not_hold_the_poses_is_refused(tmp_path, capsys):
+    """An outside review: --nominal with narrower limits than --arm wrote a dataset its
+    own loader then refused (a reading beyond the nominal's limits)."""
+    from probcal.dataset import write_yaml_atomic
+    arm = builtin_arm("sarcos5")
+    narrow = Arm(arm.name, tuple(Joint(j.name, j.type, a=j.a, d=j.d, alpha=j.alpha,
+                                       theta_offset=j.theta_offset, limits=(-0.01, 0.01))
+                                 for j in arm.joints), arm.units)
+    write_yaml_atomic(tmp_path / "narrow.yaml", narrow.to_dict(arm.units))
+    assert main(["simulate", "--arm", "sarcos5", "--nominal", str(tmp_path / "narrow.yaml"),
+                 "--methods", "open-loop", "--out", str(tmp_path / "D")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "limits of joint j1 do not hold --arm's" in err and "\n" not in err
+    assert not (tmp_path / "D").exists()

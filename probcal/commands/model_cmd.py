@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from probcal.errors import ProbcalError
-from probcal.model.arm import SIZE_RATIO
+from probcal.model.arm import SIZE_RATIO, size_ratio
 from probcal.units import UnitError, Units
 
 
@@ -237,11 +237,11 @@ def _check_converted_from(parameters, arm, chain, result: Path) -> str | None:
     units = arm.units
     nominal = dict(zip(parameters["name"], parameters["nominal"]))
     converted = chain.arm
-    size = [sum(abs(j.a) + abs(j.d) for j in x.joints) for x in (arm, converted)]     # SI
-    if min(size) > 0 and max(size) >= SIZE_RATIO * min(size):
+    ratio = size_ratio(arm, converted)
+    if not 1.0 / SIZE_RATIO < ratio < SIZE_RATIO:
         raise ProbcalError(chain.file, f"the chain {chain.base} -> {chain.tip} converts to "
-                                       f"links {size[1] / size[0]:.3g} times as long as "
-                                       f"RESULT's: an <origin> in another unit than metres?")
+                                       f"links {ratio:.3g} times as long as RESULT's: an "
+                                       f"<origin> in another unit than metres?")
     missing = [n for n in converted.param_names if n not in nominal]
     if missing:
         raise ProbcalError(result / "parameters.csv",

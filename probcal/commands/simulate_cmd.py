@@ -145,6 +145,12 @@ def run(args) -> int:
         differ = joints_differ(arm, nominal)
         if differ:
             raise ProbcalError(args.nominal, f"--nominal is not a model of --arm: {differ}")
+        for a, b in zip(arm.joints, nominal.joints):       # the readings must load with it
+            if a.limits is not None and b.limits is not None and \
+                    (b.limits[0] > a.limits[0] or b.limits[1] < a.limits[1]):
+                raise ProbcalError(args.nominal, f"--nominal's limits of joint {b.name} do not "
+                                                 f"hold --arm's, within which the poses are "
+                                                 f"drawn: the dataset would not load")
         kwargs.update(length_sigma=0.0, angle_sigma=0.0, offset_sigma=0.0)
     if args.holdout_out is not None and args.holdout is None:
         raise ProbcalError(None, "--holdout-out needs --holdout N")

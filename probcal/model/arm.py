@@ -281,13 +281,25 @@ def joints_differ(arm: Arm, other: Arm) -> str | None:
     for a, b in zip(arm.joints, other.joints):
         if a.type != b.type:
             return f"joint {b.name!r} is {b.type}, not {a.type}"
-    size = [sum(abs(j.a) + abs(j.d) for j in x.joints) for x in (arm, other)]   # SI
-    if min(size) > 0 and max(size) >= SIZE_RATIO * min(size):
-        return (f"its links are {size[1] / size[0]:.3g} times as long "
-                f"({size[1] / other.units.length_scale:.4g} {other.units.length} against "
-                f"{size[0] / other.units.length_scale:.4g}): numbers in another length unit "
+    ratio = size_ratio(arm, other)
+    if not 1.0 / SIZE_RATIO < ratio < SIZE_RATIO:
+        size = link_size(arm)
+        return (f"its links are {ratio:.3g} times as long "
+                f"({ratio * size / other.units.length_scale:.4g} {other.units.length} against "
+                f"{size / other.units.length_scale:.4g}): numbers in another length unit "
                 f"than its arm.yaml says?")
     return None
+
+
+def link_size(arm: Arm) -> float:
+    """sum(|a| + |d|) over the joints (SI): the arm's scale."""
+    return float(sum(abs(j.a) + abs(j.d) for j in arm.joints))
+
+
+def size_ratio(arm: Arm, other: Arm) -> float:
+    """``other``'s :func:`link_size` over ``arm``'s (1 when either is 0)."""
+    a, b = link_size(arm), link_size(other)
+    return b / a if a > 0 and b > 0 else 1.0
 
 
 def param_scale(arm: Arm, units: Units) -> np.ndarray:
