@@ -65,7 +65,7 @@ import re
 import shutil
 import uuid
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -599,6 +599,8 @@ class Sensors:
     circles: dict
     wrenches: dict
     joints: dict
+    #: "section.key" of each sigma sensors.yaml gave (the others are the defaults)
+    given: frozenset = field(default=frozenset(), compare=False)
 
     def joint_sigmas(self, arm: Arm) -> np.ndarray:
         """(n,) joint reading sigma per joint: rad for revolute, m for prismatic."""
@@ -635,7 +637,22 @@ class Sensors:
                                              f"{high / units.scale(keys[key]):g} {unit}): a "
                                              f"wrong unit?")
                 getattr(out, section)[key] = si
-        return out
+        return replace(out, given=frozenset(f"{section}.{key}" for section in SENSOR_KEYS
+                                            for key in (data.get(section) or {})))
+
+    def defaulted_prismatic_note(self, arm: Arm) -> str | None:
+        """A note when sensors.yaml gave the joints' ``sigma`` but not ``prismatic_sigma``
+        and the arm has prismatic joints: FORMAT.md's one joint sigma is read as the
+        revolute joints' (an angle); the prismatic ones keep the default."""
+        prismatic = [j.name for j in arm.joints if j.is_prismatic]
+        if not prismatic or "joints.prismatic_sigma" in self.given or \
+                "joints.sigma" not in self.given:
+            return None
+        u = arm.units
+        return (f"sensors.yaml gives joints.sigma (the revolute joints', in {u.angle}) but no "
+                f"joints.prismatic_sigma: {', '.join(prismatic)} "
+                f"{'reads' if len(prismatic) == 1 else 'read'} with the default "
+                f"{self.joints['prismatic_sigma'] / u.length_scale:g} {u.length}")
 
     def to_dict(self, units: Units) -> dict:
         """The sensors.yaml mapping in ``units`` (every key written)."""

@@ -460,3 +460,27 @@ def test_mistakes_found_by_an_audit_of_bad_input_are_one_line(folders, tmp_path,
     assert run(["design", "--arm", "sarcos5", "--poses", "10", "--marker", "100,50,0",
                 "--out", str(tmp_path / "c.csv")]) == 2
     one_line_error(capsys, "--marker 100,50,0", "a wrong length unit?")
+
+
+def test_a_prismatic_joint_without_its_sigma_gets_a_note(tmp_path, capsys):
+    """FORMAT.md's sensors.yaml has one joints.sigma; probcal reads it as the revolute
+    joints' (an angle) and gave a prismatic joint the default 0.001 mm without a word
+    (an outside FORMAT.md audit). calibrate now says so; with prismatic_sigma it does not."""
+    from probcal.dataset import load, write
+    from probcal.model.arm import Arm, Joint
+    from probcal.simulate import simulate
+    arm = Arm("rpr", (Joint("j1", a=0.3, alpha=np.pi / 2, limits=(-2.0, 2.0)),
+                      Joint("j2", type="prismatic", d=0.1, alpha=-np.pi / 2, limits=(0.0, 0.3)),
+                      Joint("j3", a=0.2, limits=(-2.0, 2.0))))
+    write(simulate(arm, ["open-loop"], "ideal", 1, poses=40), tmp_path / "D")
+    text = (tmp_path / "D" / "sensors.yaml").read_text()
+    assert "prismatic_sigma" in text
+    run(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R1")])
+    assert "prismatic_sigma" not in capsys.readouterr().err
+    sensors = load(tmp_path / "D").sensors.to_dict(arm.units)
+    del sensors["joints"]["prismatic_sigma"]
+    import yaml
+    (tmp_path / "D" / "sensors.yaml").write_text(yaml.safe_dump(sensors))
+    run(["calibrate", str(tmp_path / "D"), "--out", str(tmp_path / "R2")])
+    err = capsys.readouterr().err
+    assert "no joints.prismatic_sigma: j2 reads with the default" in err

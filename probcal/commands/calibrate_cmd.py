@@ -95,6 +95,9 @@ def run(args) -> int:
     if args.robust_k is not None and args.robust is None:
         raise ProbcalError(None, "--robust-k needs --robust huber|cauchy")
     dataset = load(args.dataset)
+    note = dataset.sensors.defaulted_prismatic_note(dataset.arm)
+    if note and not args.quiet:
+        print(f"note: {note}", file=sys.stderr)
     methods = None
     if args.methods is not None:
         from probcal.graph import method_names
