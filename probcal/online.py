@@ -113,6 +113,13 @@ class Step:
     flagged: bool
 
 
+def _missing(cells: pd.Series) -> np.ndarray:
+    """(N,) bool: cells that are no id or name: NaN, empty, or a missing value's text."""
+    from probcal.dataset import MISSING_TEXTS
+    return cells.isna().to_numpy() | cells.astype(str).str.strip().str.lower().isin(
+        MISSING_TEXTS | {""}).to_numpy()
+
+
 def _plain_text(v) -> str:
     """A table cell for a message: numbers as printed (40, inf, not np.int64(40)), text
     quoted."""
@@ -219,7 +226,6 @@ class _Online:
         ProbcalError naming the chunk and what is wrong."""
         from probcal.dataset import QUAT, beyond_limits, limits_text, numeric_values
         arm = self.template.arm
-        from probcal.dataset import MISSING_TEXTS
         where = f"chunk {self.chunks_ + 1}"
         if not isinstance(poses, pd.DataFrame):
             raise ProbcalError(None, f"{where}: a poses table (pandas DataFrame) is needed, "
@@ -260,8 +266,7 @@ class _Online:
                                          f"{_plain_text(poses['pose'].iloc[int(np.argmax(zero))])}"
                                          f": quaternion (qw, qx, qy, qz) has zero norm")
         ids = poses["pose"]
-        bad = ids.isna().to_numpy() | ids.astype(str).str.strip().str.lower().isin(
-            MISSING_TEXTS | {""}).to_numpy()
+        bad = _missing(ids)
         if bad.any():
             raise ProbcalError(None, f"{where}: a pose id reads "
                                      f"{_plain_text(ids.iloc[int(np.argmax(bad))])}, not an id")
@@ -275,8 +280,7 @@ class _Online:
             if c not in out.columns:
                 out[c] = "poses"
             names = out[c]
-            bad = names.isna().to_numpy() | names.astype(str).str.strip().str.lower().isin(
-                MISSING_TEXTS | {""}).to_numpy()
+            bad = _missing(names)
             if bad.any():
                 raise ProbcalError(None, f"{where}: pose "
                                          f"{_plain_text(ids.iloc[int(np.argmax(bad))])}: {c} "

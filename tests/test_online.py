@@ -284,6 +284,11 @@ def test_chunks_and_options_the_stream_cannot_use_are_one_line(stream):
         est.update(c)
     with pytest.raises(ProbcalError, match="was streamed before"):
         est.update(cs[-1])
+    nameless = cs[-1].copy()
+    nameless["pose"] += 1000
+    nameless.loc[nameless.index[0], "tracker"] = np.nan    # it was dropped, pose counted
+    with pytest.raises(ProbcalError, match="tracker reads nan, not a name"):
+        est.update(nameless)
     est.finish()
     assert np.isfinite(est.estimate()[0]["std"].dropna()).all()
     with pytest.raises(ProbcalError, match="still warming up"):
