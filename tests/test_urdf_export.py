@@ -357,3 +357,32 @@ def test_to_urdf_refuses_a_urdf_with_an_origin_in_mm(tiago_result, tmp_path, cap
                     "base_footprint", "--tip", "wrist_ft_tool_link", "--out", out)
     assert code == 2 and "times as long as RESULT's" in err and "\n" not in err
     assert not out.exists()
+
+
+def test_to_urdf_writes_the_tracker_and_markers_of_the_links(tiago_result, tmp_path, capsys):
+    """From an outside audit: the tracker's pose of the base link existed only as printed
+    6-digit text. --frames-out writes it (and each marker in the tip link) at full
+    precision; with the calibrated URDF's own forward kinematics (independent, from its
+    text) they predict what the result predicts."""
+    from probcal.dataset import Frames, read_yaml
+    from probcal.units import Units
+    w = tiago_result
+    out, frames_out = tmp_path / "cal.urdf", tmp_path / "links.yaml"
+    assert main(["model", "to-urdf", str(w / "result"), "--urdf", str(TIAGO_URDF), "--base",
+                 "base_footprint", "--tip", "wrist_ft_tool_link", "--out", str(out),
+                 "--frames-out", str(frames_out)]) == 0
+    assert f"wrote {frames_out}" in capsys.readouterr().out
+    res = load_result(w / "result")
+    arm, frames = res["arm"], res["frames"]
+    links = Frames.from_dict(read_yaml(frames_out), Units("mm", "deg"), frames_out)
+    q = random_q(urdf_chain(TIAGO_URDF, "base_footprint", "wrist_ft_tool_link"),
+                 np.random.default_rng(6), 20)
+    T = urdf_forward(parse_urdf(out.read_text()), q, "base_footprint", "wrist_ft_tool_link")
+    for name, marker2last in frames.markers.items():
+        p_links = (links.trackers["qualisys"] @ T @ links.markers[name])[:, :3, 3]
+        p_result = (frames.trackers["qualisys"] @ forward(arm, q) @ marker2last)[:, :3, 3]
+        assert np.abs(p_links - p_result).max() < 1e-9, name
+    assert main(["model", "to-urdf", str(w / "result"), "--urdf", str(TIAGO_URDF), "--tip",
+                 "wrist_ft_tool_link", "--out", str(out), "--frames-out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--frames-out" in err and "\n" not in err

@@ -66,6 +66,11 @@ def register(subparsers) -> None:
                    help="URDF to write (atomically; may not be ROBOT.urdf itself)")
     t.add_argument("--no-hayati", action="store_true",
                    help="the arm was converted with from-urdf --no-hayati")
+    t.add_argument("--frames-out", metavar="FRAMES.yaml",
+                   help="also write the tracker's pose of the BASE link and each marker's "
+                        "pose in the TIP link (the ones printed) at full precision, in "
+                        "frames.yaml's layout with the BASE link in place of DH frame 0 and "
+                        "the TIP link in place of frame n (the F/T sensor frame is left out)")
     t.set_defaults(func=run_to_urdf)
 
 
@@ -269,7 +274,17 @@ def run_to_urdf(args) -> int:
     out = check_out(args.out, "--out", {"the input URDF": urdf, "RESULT": result})
     if result.is_dir() and result.resolve() in out.resolve().parents:
         raise ProbcalError(out, "--out is inside the RESULT folder; write the URDF elsewhere")
+    frames_out = None
+    if args.frames_out:
+        frames_out = check_out(args.frames_out, "--frames-out",
+                               {"the input URDF": urdf, "RESULT": result, "--out": out})
+        if result.is_dir() and result.resolve() in frames_out.resolve().parents:
+            raise ProbcalError(frames_out, "--frames-out is inside the RESULT folder; write "
+                                           "it elsewhere")
     arm, frames, deflection, parameters = _load_arm_and_frames(result)
+    if frames_out and not (frames.trackers or frames.markers):
+        raise ProbcalError(result, "--frames-out: RESULT has no frames (an arm.yaml, or a "
+                                   "result without frames.yaml)")
     units = arm.units
     model = read_urdf(urdf)
     base = args.base or model.root_of(args.tip)
@@ -310,6 +325,15 @@ def run_to_urdf(args) -> int:
         pose = format_pose(tip_from_last @ T, units,                 # a point: no rpy
                            position_only=name in frames.point_markers)
         print(f"marker {name}: in the {args.tip} link:  {pose}")
+    if frames_out:
+        from probcal.dataset import Frames, write_yaml_atomic
+        linked = Frames(trackers={n: T @ base_in_dh for n, T in frames.trackers.items()},
+                        markers={n: tip_from_last @ T for n, T in frames.markers.items()},
+                        point_markers=set(frames.point_markers))
+        make_parent(frames_out)
+        write_yaml_atomic(frames_out, linked.to_dict(units))
+        print(f"wrote {args.frames_out}: the tracker pose(s) of the {base} link and the "
+              f"marker(s) in the {args.tip} link ({units.length}, {units.angle})")
     if deflection is not None:
         joints = ", ".join(arm.joints[j].name for j in deflection.joints)
         rigid = ("the arm at the fitted poses' mean deflection, without the deflection's "
