@@ -68,8 +68,8 @@ from probcal.errors import ProbcalError
 from probcal.factors.pose_tracker import make_pose_factor, pose_residuals
 from probcal.graph import build
 from probcal.problem import initial_values, measurements
-from probcal.solve import (POSE_FIELDS, STILL_CAP, STILL_SIGMAS, identify,
-                           pose_param_jacobian, still_joints)
+from probcal.solve import (POSE_FIELDS, identify, pose_param_jacobian, still_joints,
+                           still_tolerance)
 from probcal.spatial import matrix_to_rpy
 
 DEG = np.pi / 180.0
@@ -168,35 +168,40 @@ class _Online:
         self._take(poses)
         self._buffer.append(poses)
         n = sum(p["pose"].nunique() for p in self._buffer)
-        if n < self.warmup or not self._warm(n):
+        if n < self.warmup:
             return []
-        return self._begin()
+        meas = self._warm_measurements()
+        if not self._warm(meas, n):
+            return []
+        return self._begin(meas)
 
     def _take(self, poses: pd.DataFrame) -> None:
         self.chunks_ += 1
         self._seen.update(poses["pose"].tolist())
 
-    def _warm(self, n: int) -> bool:
-        """Whether the buffered poses (``n`` of them, at least ``warmup``) can fix the
-        parameters held for the stream: as many residual rows as unknowns, and every
-        joint moved (:func:`probcal.solve.still_joints`) or :data:`WARMUP_STRETCH` times
-        ``warmup`` (at least 30) poses waited for (a joint still until then is held, as
-        batch holds a joint that never moves)."""
-        meas = measurements(self._view(pd.concat(self._buffer, ignore_index=True)),
+    def _warm_measurements(self):
+        """The open-loop measurements of the buffered warm-up chunks."""
+        return measurements(self._view(pd.concat(self._buffer, ignore_index=True)),
                             ["open-loop"])
+
+    def _warm(self, meas, n: int) -> bool:
+        """Whether the buffered poses (``n`` of them, at least ``warmup``; ``meas`` their
+        measurements) can fix the parameters held for the stream: as many residual rows as
+        unknowns, and every joint moved (:func:`probcal.solve.still_joints`) or
+        :data:`WARMUP_STRETCH` times ``warmup`` (at least 30) poses waited for (a joint still
+        until then is held, as batch holds a joint that never moves)."""
         rows = sum(b.dim for _, _, b, _ in meas.pose_batches)
-        frames = 6 * len({t for t, _, _, _ in meas.pose_batches}) + sum(
-            6 if b.has_orientation else 3 for _, _, b, _ in
-            {m: (t, m, b, i) for t, m, b, i in meas.pose_batches}.values())
+        trackers = {t for t, _, _, _ in meas.pose_batches}
+        oriented = {m: b.has_orientation for _, m, b, _ in meas.pose_batches}
+        frames = 6 * len(trackers) + sum(6 if o else 3 for o in oriented.values())
         if rows < self.template.arm.n_params + frames:
             return False
         return not still_joints(meas).any() or n >= WARMUP_STRETCH * max(self.warmup, 30)
 
-    def _begin(self) -> list[Step]:
-        """End the warm-up on the buffered chunks: set up, then take them."""
-        warm = pd.concat(self._buffer, ignore_index=True)
-        self._setup(warm)
-        meas = measurements(self._view(warm), ["open-loop"])
+    def _begin(self, meas) -> list[Step]:
+        """End the warm-up on the buffered chunks (``meas`` their measurements): set up,
+        then take them."""
+        self._setup(meas)
         self.still_ = still_joints(meas)
         self._still_at = np.concatenate([b.q for _, _, b, _ in meas.pose_batches]).mean(axis=0)
         self._still_sigma = meas.joint_sigma
@@ -211,7 +216,7 @@ class _Online:
         for j in np.flatnonzero(self.still_):
             name = arm.joint_names[j]
             moved = np.abs(poses[name].to_numpy(float) - self._still_at[j]) > \
-                min(STILL_SIGMAS * self._still_sigma[j], STILL_CAP)
+                still_tolerance(self._still_sigma[j])
             if moved.any():
                 raise ProbcalError(None, f"chunk {self.chunks_ + 1}: joint {name} moves, but "
                                          f"it did not in the warm-up, so the parameters only "
@@ -313,7 +318,7 @@ class _Online:
             if n < self.warmup:
                 raise ProbcalError(self.template.path, f"only {n} poses streamed: the "
                                                        f"warm-up needs {self.warmup}")
-            self._begin()
+            self._begin(self._warm_measurements())
         return self
 
     # --- setup -----------------------------------------------------------------------
@@ -328,9 +333,10 @@ class _Online:
                                    f"{marker!r} first appears after the warm-up")
         return batches
 
-    def _setup(self, poses: pd.DataFrame) -> None:
-        view = self._view(poses)
-        meas = measurements(view, ["open-loop"])
+    def _setup(self, meas) -> None:
+        """Initial values, identifiability and the graph layout from the warm-up's
+        measurements ``meas``."""
+        view = self._view(pd.concat(self._buffer, ignore_index=True))
         init = initial_values(view, meas)
         self.identifiability_ = identify(meas, init, tol=self.tol)
         problem = build(meas, init, self.identifiability_.free)

@@ -124,6 +124,12 @@ STILL_SIGMAS = 10.0
 STILL_CAP = 1e-3
 
 
+def still_tolerance(sigma):
+    """The span (rad or m, like ``sigma``) within which a joint's readings count as still:
+    :data:`STILL_SIGMAS` reading sigmas, at most :data:`STILL_CAP`."""
+    return np.minimum(STILL_SIGMAS * np.asarray(sigma, dtype=float), STILL_CAP)
+
+
 def still_joints(meas: Measurements) -> np.ndarray:
     """(n,) bool: the joints whose open-loop readings all lie within :data:`STILL_SIGMAS`
     reading sigmas (and :data:`STILL_CAP`) of each other (did not move; all False without
@@ -133,7 +139,7 @@ def still_joints(meas: Measurements) -> np.ndarray:
         return np.zeros(meas.arm.n, dtype=bool)
     Q = np.concatenate([b.q for b in batches])
     sigma = np.max([b.joint_sigma for b in batches], axis=0)
-    return np.ptp(Q, axis=0) <= np.minimum(STILL_SIGMAS * sigma, STILL_CAP)
+    return np.ptp(Q, axis=0) <= still_tolerance(sigma)
 
 
 def _still_joints_still(meas: Measurements) -> Measurements:
